@@ -1,0 +1,35 @@
+# make demo  - create .venv if missing, install torch (pinned) then Bellwether, run the quickstart
+# make test  - same venv, run the test suite
+# make bench - throughput benchmark against a plain-PyTorch reference loop
+PYTHON ?= python3.11
+VENV ?= .venv
+# torchrl 0.15's compiled extension (prioritized replay) matches this torch; override with care.
+TORCH_VERSION ?= 2.14.1
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.bellwether-installed-torch-$(TORCH_VERSION)
+
+.PHONY: demo test bench install clean-results
+
+install: $(STAMP)
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+# torch first, pinned, so that no later requirement lets pip resolve another multi-GB build.
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install "torch==$(TORCH_VERSION)"
+	$(BIN)/python -m pip install -e ".[dev]" "torch==$(TORCH_VERSION)"
+	touch $@
+
+demo: install
+	$(BIN)/bellwether run suites/quickstart.toml --results results
+	@echo "leaderboard: results/leaderboard/index.html (also leaderboard.md, leaderboard.csv)"
+
+test: install
+	$(BIN)/python -m pytest
+
+bench: install
+	$(BIN)/python bench/throughput.py
+
+clean-results:
+	rm -rf results/bellwether.sqlite* results/leaderboard

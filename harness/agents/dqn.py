@@ -1,0 +1,322 @@
+"""DQN from TorchRL parts: QValueActor, DQNLoss, a TorchRL replay buffer and a target updater.
+
+The collection loop is Bellwether's own and deliberately lean: it steps a gymnasium vector env
+(one env per training-level sampler) with the raw Q-network and writes one TensorDict per vector
+step into the TorchRL buffer. TorchRL's ``Collector`` costs ~185 µs of wrapper overhead per env
+step here (``../reference`` numbers in README), more than the CartPole step itself; everything
+that learns — the loss, the buffer, the target updates, n-step returns — is TorchRL's.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Annotated, ClassVar, Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from pydantic import Field, model_validator
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import (
+    Categorical,
+    LazyTensorStorage,
+    TensorDictPrioritizedReplayBuffer,
+    TensorDictReplayBuffer,
+)
+from torchrl.envs.transforms import MultiStepTransform
+from torchrl.modules import QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+
+from harness.critics import build_q_network
+from harness.registry import AGENTS, ComponentConfig
+
+log = logging.getLogger(__name__)
+
+Fraction = Annotated[float, Field(ge=0.0, le=1.0)]
+
+
+class DQNConfig(ComponentConfig):
+    """DQN hyperparameters; defaults follow CleanRL's CartPole DQN scaled to 50k frames."""
+
+    lr: Annotated[float, Field(gt=0.0, le=1.0)] = 2.5e-4
+    gamma: Annotated[float, Field(gt=0.0, le=1.0)] = 0.99
+    batch_size: Annotated[int, Field(gt=0, le=65_536)] = 128
+    buffer_size: Annotated[int, Field(gt=0, le=10_000_000)] = 10_000
+    learning_starts: Annotated[int, Field(ge=0)] = 1_000
+    train_every_frames: Annotated[int, Field(gt=0)] = 10
+    target_update_frames: Annotated[int, Field(gt=0)] = 500
+    tau: Annotated[float, Field(gt=0.0, le=1.0)] = 1.0
+    eps_start: Fraction = 1.0
+    eps_end: Fraction = 0.05
+    exploration_fraction: Annotated[float, Field(gt=0.0, le=1.0)] = 0.5
+    double: bool = False
+    dueling: bool = False
+    n_step: Annotated[int, Field(ge=1, le=50)] = 1
+    prioritized: bool = False
+    priority_alpha: Annotated[float, Field(ge=0.0, le=1.0)] = 0.6
+    priority_beta: Fraction = 0.4
+    num_envs: Annotated[int, Field(ge=1, le=256)] = 8
+    collect_frames: Annotated[int, Field(ge=1)] = 80
+    max_grad_norm: Annotated[float, Field(gt=0.0)] | None = None
+    loss: Literal["l2", "smooth_l1"] = "l2"
+
+    @model_validator(mode="after")
+    def _eps_order(self) -> DQNConfig:
+        if self.eps_end > self.eps_start:
+            raise ValueError(f"eps_end ({self.eps_end}) <= eps_start ({self.eps_start})")
+        return self
+
+
+class DivergedError(RuntimeError):
+    """The loss became NaN or infinite."""
+
+
+@dataclass
+class TrainStats:
+    """What the training loop measured, for metrics and curves."""
+
+    frames: int = 0
+    updates: int = 0
+    train_s: float = 0.0
+    episode_returns: list[float] = field(default_factory=list)
+    curves: list[tuple[int, str, float]] = field(default_factory=list)
+
+
+ProgressFn = Callable[[int], None]
+
+
+@AGENTS.register("dqn", config=DQNConfig)
+class DQNAgent:
+    """DQN with double, dueling, n-step and prioritized-replay options (TorchRL parts)."""
+
+    action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete"})
+
+    def __init__(self, config: DQNConfig, body: nn.Module, observation_shape: tuple[int, ...],
+                 num_actions: int, *, total_frames: int, seed: int) -> None:
+        self.config = config
+        self.num_actions = num_actions
+        self.observation_shape = observation_shape
+        self.total_frames = total_frames
+        self._rng = np.random.default_rng(seed)
+        self.qnet = build_q_network(body, num_actions, dueling=config.dueling)
+        spec = Categorical(num_actions)
+        self.actor = QValueActor(self.qnet, in_keys=["observation"], spec=spec)
+        self.loss = DQNLoss(self.actor, loss_function=config.loss, delay_value=True,
+                            double_dqn=config.double, action_space=spec)
+        self.loss.make_value_estimator(gamma=config.gamma)
+        # fused Adam: one kernel for all parameters, ~0.1 ms less per update on CPU than the
+        # per-tensor loop (measured, bench/); same maths.
+        self.optimizer = torch.optim.Adam(self.loss.value_network_params.values(True, True),
+                                          lr=config.lr, fused=True)
+        interval = max(1, config.target_update_frames // config.train_every_frames)
+        self.target_updater = (HardUpdate(self.loss, value_network_update_interval=interval)
+                               if config.tau == 1.0 else SoftUpdate(self.loss, tau=config.tau))
+        self.buffer = self._build_buffer()
+        self._multi_step = (MultiStepTransform(n_steps=config.n_step, gamma=config.gamma)
+                            if config.n_step > 1 else None)
+        self.updates_done = 0
+
+    def _build_buffer(self) -> TensorDictReplayBuffer:
+        storage = LazyTensorStorage(self.config.buffer_size)
+        if self.config.prioritized:
+            return TensorDictPrioritizedReplayBuffer(
+                alpha=self.config.priority_alpha, beta=self.config.priority_beta,
+                storage=storage, batch_size=self.config.batch_size, priority_key="td_error")
+        return TensorDictReplayBuffer(storage=storage, batch_size=self.config.batch_size)
+
+    # -- acting ------------------------------------------------------------------------------
+
+    def epsilon(self, frame: int) -> float:
+        """Linear decay from eps_start to eps_end over exploration_fraction of the budget."""
+        c = self.config
+        span = max(1.0, c.exploration_fraction * self.total_frames)
+        return c.eps_end + (c.eps_start - c.eps_end) * max(0.0, 1.0 - frame / span)
+
+    @torch.no_grad()
+    def q_values(self, observation: np.ndarray) -> np.ndarray:
+        """Q-values [B, A] of the online network for observations [B, *obs]."""
+        self.qnet.eval()
+        q = self.qnet(torch.as_tensor(observation, dtype=torch.float32))
+        self.qnet.train()
+        return q.numpy()
+
+    def explore(self, observation: np.ndarray, epsilon: float) -> np.ndarray:
+        """ε-greedy actions [B] for observations [B, *obs]."""
+        batch = observation.shape[0]
+        actions = self._rng.integers(0, self.num_actions, size=batch)
+        greedy = self._rng.random(batch) >= epsilon
+        if greedy.any():
+            with torch.no_grad():
+                q = self.qnet(torch.as_tensor(observation[greedy], dtype=torch.float32))
+            actions[greedy] = q.argmax(dim=-1).numpy()
+        return actions
+
+    # -- learning ----------------------------------------------------------------------------
+
+    def write(self, transitions: TensorDict) -> None:
+        """Add transitions ``[num_envs, T]`` (time last) to the buffer, n-step aware."""
+        if self._multi_step is not None:
+            # MultiStepTransform keeps the last n steps of each env row and returns the
+            # n-step transitions that are complete (None until n steps were seen).
+            transitions = self._multi_step.inv(transitions)
+            if transitions is None or not transitions.numel():
+                return
+        self.buffer.extend(transitions.reshape(-1))
+
+    def update(self) -> float:
+        """One gradient step on a sampled batch; returns the loss value."""
+        c = self.config
+        sample = self.buffer.sample()
+        loss = self.loss(sample)["loss"]
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise DivergedError(f"DQN loss became {value} after {self.updates_done} updates")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if c.max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(self.qnet.parameters(), c.max_grad_norm)
+        self.optimizer.step()
+        self.target_updater.step()
+        if c.prioritized:
+            # DQNLoss writes the squared TD error; PER (Schaul et al. 2016) ranks by |δ|.
+            sample.set("td_error", sample.get("td_error").sqrt())
+            self.buffer.update_tensordict_priority(sample)
+        self.updates_done += 1
+        return value
+
+    def _anneal_beta(self, frame: int) -> None:
+        if self.config.prioritized:
+            c = self.config
+            self.buffer.sampler.beta = c.priority_beta + (1.0 - c.priority_beta) * min(
+                1.0, frame / self.total_frames)
+
+    def train(self, envs: gym.vector.VectorEnv, *, seed: int,
+              progress: ProgressFn | None = None, curve_points: int = 100) -> TrainStats:
+        """Collect ``total_frames`` frames from ``envs`` and learn from the buffer.
+
+        Frames are collected in chunks of ``collect_frames``, written to the buffer in one
+        ``extend`` (per-write overhead dominates a CartPole step), then the updates that the
+        new frames unlock run: one per ``train_every_frames`` after ``learning_starts``.
+
+        Args:
+            envs: a vector env with ``autoreset_mode=SAME_STEP`` (final observations in
+                ``info["final_obs"]``).
+            seed: seeds the envs' resets.
+            progress: called with the frame count about every 1% of the budget.
+            curve_points: about how many points each learning curve gets.
+        """
+        c = self.config
+        stats = TrainStats()
+        num_envs = envs.num_envs
+        chunk = _Chunk(max(1, c.collect_frames // num_envs), num_envs, envs)
+        curve_every = max(num_envs, self.total_frames // curve_points)
+        next_curve = curve_every
+        window_returns: list[float] = []
+        window_losses: list[float] = []
+        episode_return = np.zeros(num_envs)
+        obs, _ = envs.reset(seed=seed)
+        frames = 0
+        start = time.perf_counter()
+        while frames < self.total_frames:
+            steps = min(chunk.steps, -(-(self.total_frames - frames) // num_envs))
+            for t in range(steps):
+                actions = self.explore(obs, self.epsilon(frames))
+                next_obs, reward, terminated, truncated, info = envs.step(actions)
+                done = terminated | truncated
+                chunk.put(t, obs, actions, reward, next_obs, terminated, truncated)
+                for i in np.flatnonzero(done):
+                    chunk.next_obs[t, i] = info["final_obs"][i]
+                episode_return += reward
+                for i in np.flatnonzero(done):
+                    window_returns.append(float(episode_return[i]))
+                    stats.episode_returns.append(float(episode_return[i]))
+                    episode_return[i] = 0.0
+                obs = next_obs
+                frames += num_envs
+            self.write(chunk.transitions(steps))
+            if frames >= c.learning_starts and len(self.buffer) >= c.batch_size:
+                due = (frames - c.learning_starts) // c.train_every_frames + 1 - self.updates_done
+                self._anneal_beta(frames)
+                for _ in range(max(0, due)):
+                    window_losses.append(self.update())
+            if frames >= next_curve or frames >= self.total_frames:
+                _append_curve(stats.curves, frames, window_returns, window_losses,
+                              self.epsilon(frames))
+                window_returns, window_losses = [], []
+                next_curve += curve_every
+                if progress is not None:
+                    progress(frames)
+        stats.frames = frames
+        stats.updates = self.updates_done
+        stats.train_s = time.perf_counter() - start
+        return stats
+
+    @torch.no_grad()
+    def td_residuals(self, chunk: int = 4096) -> np.ndarray:
+        """|TD residual| of every stored transition under the final networks, shape [N]."""
+        self.qnet.eval()
+        out = []
+        size = len(self.buffer)
+        for lo in range(0, size, chunk):
+            batch = self.buffer.storage[lo:min(size, lo + chunk)].clone()
+            self.loss(batch)
+            out.append(batch.get("td_error").sqrt().reshape(-1))
+        self.qnet.train()
+        return torch.cat(out).numpy() if out else np.zeros(0)
+
+
+class _Chunk:
+    """Preallocated arrays for ``steps`` vector steps of ``num_envs`` transitions."""
+
+    def __init__(self, steps: int, num_envs: int, envs: gym.vector.VectorEnv) -> None:
+        self.steps = steps
+        shape = (steps, num_envs)
+        obs_space = envs.single_observation_space
+        self.obs = np.zeros(shape + obs_space.shape, dtype=np.float32)
+        self.next_obs = np.zeros_like(self.obs)
+        self.action = np.zeros(shape, dtype=np.int64)
+        self.reward = np.zeros(shape, dtype=np.float32)
+        self.terminated = np.zeros(shape, dtype=bool)
+        self.truncated = np.zeros(shape, dtype=bool)
+
+    def put(self, t: int, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
+            next_obs: np.ndarray, terminated: np.ndarray, truncated: np.ndarray) -> None:
+        self.obs[t] = obs
+        self.action[t] = action
+        self.reward[t] = reward
+        self.next_obs[t] = next_obs
+        self.terminated[t] = terminated
+        self.truncated[t] = truncated
+
+    def transitions(self, steps: int) -> TensorDict:
+        """The first ``steps`` steps as a TensorDict [num_envs, steps] (time last)."""
+        def take(a: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(np.ascontiguousarray(a[:steps].swapaxes(0, 1)))
+
+        terminated, truncated = take(self.terminated), take(self.truncated)
+        batch = list(terminated.shape)
+        return TensorDict({
+            "observation": take(self.obs),
+            "action": take(self.action),
+            "next": {
+                "observation": take(self.next_obs),
+                "reward": take(self.reward).unsqueeze(-1),
+                "terminated": terminated.unsqueeze(-1),
+                "truncated": truncated.unsqueeze(-1),
+                "done": (terminated | truncated).unsqueeze(-1),
+            },
+        }, batch_size=batch)
+
+
+def _append_curve(curves: list[tuple[int, str, float]], frame: int, returns: list[float],
+                  losses: list[float], epsilon: float) -> None:
+    if returns:
+        curves.append((frame, "train/episode_return", float(np.mean(returns))))
+    if losses:
+        curves.append((frame, "train/loss", float(np.mean(losses))))
+    curves.append((frame, "train/epsilon", epsilon))

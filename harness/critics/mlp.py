@@ -1,0 +1,40 @@
+"""The multilayer-perceptron critic body."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, ClassVar, Literal
+
+import torch
+from pydantic import Field
+from torch import nn
+from torchrl.modules import MLP
+
+from harness.registry import CRITICS, ComponentConfig
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+class MLPCriticConfig(ComponentConfig):
+    """Hidden widths (CleanRL's DQN uses 120-84 on CartPole) and the activation."""
+
+    hidden: Annotated[list[Annotated[int, Field(gt=0, le=4096)]], Field(min_length=1)] = [120, 84]
+    activation: Literal["relu", "tanh", "elu"] = "relu"
+
+
+@CRITICS.register("mlp", config=MLPCriticConfig)
+class MLPCritic(nn.Module):
+    """Flat observation → features through torchrl's MLP; the agent adds the Q head."""
+
+    observation_kinds: ClassVar[frozenset[str]] = frozenset({"flat"})
+
+    def __init__(self, config: MLPCriticConfig, observation_shape: tuple[int, ...]) -> None:
+        super().__init__()
+        self.feature_dim = config.hidden[-1]
+        self.net = MLP(in_features=math.prod(observation_shape), out_features=config.hidden[-1],
+                       num_cells=list(config.hidden[:-1]),
+                       activation_class=_ACTIVATIONS[config.activation],
+                       activate_last_layer=True)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.net(observation)

@@ -1,0 +1,234 @@
+"""``gymnasium/cartpole-physics``: CartPole levels that differ in their physics (G1).
+
+A level is a physics vector (half pole length, pole mass, cart mass, gravity, push force).
+Training ranges default to Packer et al. 2018's R ranges ("Assessing Generalization in Deep
+Reinforcement Learning", arXiv:1810.12282) and the outer ranges to their E ranges.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from pydantic import ValidationInfo, field_validator
+
+from harness.envs.base import Level, LevelFamily, make_level
+from harness.errors import ConfigError
+from harness.registry import ENVS, ComponentConfig
+
+FAMILY_ID = "gymnasium/cartpole-physics"
+FACTORS: tuple[str, ...] = ("length", "masspole", "masscart", "gravity", "force_mag")
+_LABEL_KEYS = {"length": "len", "masspole": "mp", "masscart": "mc", "gravity": "g",
+               "force_mag": "f"}
+# Interpolation cuts each training range into this many equal stripes; even stripes train,
+# odd stripes test, so every test value lies strictly between values that training uses.
+_STRIPES = 5
+_TRAIN_STRIPES = (0, 2, 4)
+_TEST_STRIPES = (1, 3)
+# Combinatorial patterns: which factors sit in the high half of their range.
+_TRAIN_PATTERNS: tuple[frozenset[int], ...] = (
+    frozenset(), *(frozenset({i}) for i in range(len(FACTORS)))
+)
+_TEST_PATTERNS: tuple[frozenset[int], ...] = tuple(
+    frozenset(c) for k in range(2, len(FACTORS) + 1) for c in combinations(range(len(FACTORS)), k)
+)
+
+
+class CartPolePhysicsConfig(ComponentConfig):
+    """Per-factor ranges as ``(low, high)``.
+
+    ``<factor>`` is the training range; ``<factor>_outer`` bounds the extrapolation range, which
+    is ``[outer_low, low) ∪ (high, outer_high]``.
+    """
+
+    length: tuple[float, float] = (0.25, 0.75)
+    masspole: tuple[float, float] = (0.05, 0.5)
+    masscart: tuple[float, float] = (0.5, 1.5)
+    gravity: tuple[float, float] = (8.8, 10.8)
+    force_mag: tuple[float, float] = (5.0, 15.0)
+    length_outer: tuple[float, float] = (0.05, 1.0)
+    masspole_outer: tuple[float, float] = (0.01, 1.0)
+    masscart_outer: tuple[float, float] = (0.25, 2.0)
+    gravity_outer: tuple[float, float] = (7.0, 12.8)
+    force_mag_outer: tuple[float, float] = (1.0, 20.0)
+
+    @field_validator(*FACTORS)
+    @classmethod
+    def _positive_range(cls, value: tuple[float, float]) -> tuple[float, float]:
+        low, high = value
+        if not 0.0 < low < high:
+            raise ValueError("a range [low, high] with 0 < low < high")
+        return value
+
+    @field_validator(*(f"{name}_outer" for name in FACTORS))
+    @classmethod
+    def _outer_range(cls, value: tuple[float, float], info: ValidationInfo) -> tuple[float, float]:
+        low, high = value
+        factor = info.field_name.removesuffix("_outer") if info.field_name else ""
+        train = info.data.get(factor)
+        if train is None:
+            # The training range already failed and reports its own error.
+            return value
+        if not 0.0 < low < train[0] or not high > train[1]:
+            raise ValueError(
+                f"a range [low, high] with 0 < low < {train[0]} and high > {train[1]} "
+                f"(strictly around the training range {factor} = {list(train)})"
+            )
+        return value
+
+    def train_range(self, factor: str) -> tuple[float, float]:
+        """The training range of ``factor``."""
+        return getattr(self, factor)
+
+    def outer_range(self, factor: str) -> tuple[float, float]:
+        """The outer bounds of ``factor``'s extrapolation range."""
+        return getattr(self, f"{factor}_outer")
+
+
+class CartPolePhysicsEnv(CartPoleEnv):
+    """CartPole with given physics; derived masses are recomputed (G1 pitfall).
+
+    Gymnasium's CartPoleEnv computes ``total_mass`` and ``polemass_length`` once in its
+    constructor, so assigning ``masspole`` or ``length`` afterwards silently keeps the old
+    dynamics. This class sets every factor through :meth:`set_physics`, which recomputes them.
+    """
+
+    def __init__(
+        self,
+        length: float,
+        masspole: float,
+        masscart: float,
+        gravity: float,
+        force_mag: float,
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__(render_mode=render_mode)
+        self.set_physics(length=length, masspole=masspole, masscart=masscart, gravity=gravity,
+                         force_mag=force_mag)
+
+    def set_physics(
+        self, *, length: float, masspole: float, masscart: float, gravity: float,
+        force_mag: float,
+    ) -> None:
+        """Set the five factors and the quantities CartPoleEnv derives from them."""
+        self.length = float(length)
+        self.masspole = float(masspole)
+        self.masscart = float(masscart)
+        self.gravity = float(gravity)
+        self.force_mag = float(force_mag)
+        self.total_mass = self.masspole + self.masscart
+        self.polemass_length = self.masspole * self.length
+
+
+@ENVS.register(FAMILY_ID, config=CartPolePhysicsConfig)
+class CartPolePhysicsFamily(LevelFamily):
+    """CartPole levels over pole length, pole mass, cart mass, gravity and force (Packer 2018).
+
+    Splits (every factor is drawn independently and uniformly):
+
+    - ``iid``: train and test from the training ranges.
+    - ``interpolation``: each training range is cut into 5 equal stripes; train values come
+      from stripes 0, 2, 4 and test values from stripes 1, 3, so test values lie inside the
+      training range in sub-intervals no training level uses.
+    - ``extrapolation``: train from the training ranges; every test factor lies outside its
+      training range, below or above with equal chance, within the outer range.
+    - ``combinatorial``: each range has a low and a high half; training levels have at most one
+      factor in its high half (every such pattern appears), test levels at least two.
+    """
+
+    family_id: ClassVar[str] = FAMILY_ID
+    splits: ClassVar[tuple[str, ...]] = ("iid", "interpolation", "extrapolation", "combinatorial")
+    has_success: ClassVar[bool] = False
+    reference_return: ClassVar[float] = 500.0
+    max_episode_steps: ClassVar[int] = 500
+
+    config: CartPolePhysicsConfig
+
+    def draw_levels(
+        self,
+        split: str,
+        train_levels: int,
+        test_levels: int,
+        train_rng: np.random.Generator,
+        test_rng: np.random.Generator,
+    ) -> tuple[list[Level], list[Level]]:
+        """Draw physics vectors as the class docstring defines each split."""
+        if split == "iid":
+            train = [self._uniform(train_rng) for _ in range(train_levels)]
+            test = [self._uniform(test_rng) for _ in range(test_levels)]
+        elif split == "interpolation":
+            train = [self._striped(train_rng, _TRAIN_STRIPES) for _ in range(train_levels)]
+            test = [self._striped(test_rng, _TEST_STRIPES) for _ in range(test_levels)]
+        elif split == "extrapolation":
+            train = [self._uniform(train_rng) for _ in range(train_levels)]
+            test = [self._outside(test_rng) for _ in range(test_levels)]
+        else:
+            train = self._combinatorial_train(train_rng, train_levels)
+            n_patterns = len(_TEST_PATTERNS)
+            test = [self._halves(test_rng, _TEST_PATTERNS[int(test_rng.integers(n_patterns))])
+                    for _ in range(test_levels)]
+        return [self._level(p) for p in train], [self._level(p) for p in test]
+
+    def make_env(self, level: Level) -> gym.Env:
+        """CartPole with the level's physics, truncated at 500 steps."""
+        self._check_level(level)
+        env = CartPolePhysicsEnv(**{name: level.params[name] for name in FACTORS})
+        return gym.wrappers.TimeLimit(env, max_episode_steps=self.max_episode_steps)
+
+    def _level(self, physics: dict[str, float]) -> Level:
+        label = ",".join(f"{_LABEL_KEYS[name]}={physics[name]:.3g}" for name in FACTORS)
+        return make_level(FAMILY_ID, physics, label)
+
+    def _uniform(self, rng: np.random.Generator) -> dict[str, float]:
+        return {name: float(rng.uniform(*self.config.train_range(name))) for name in FACTORS}
+
+    def _striped(self, rng: np.random.Generator, stripes: tuple[int, ...]) -> dict[str, float]:
+        physics = {}
+        for name in FACTORS:
+            low, high = self.config.train_range(name)
+            width = (high - low) / _STRIPES
+            stripe = stripes[int(rng.integers(len(stripes)))]
+            physics[name] = float(rng.uniform(low + stripe * width, low + (stripe + 1) * width))
+        return physics
+
+    def _outside(self, rng: np.random.Generator) -> dict[str, float]:
+        physics = {}
+        for name in FACTORS:
+            low, high = self.config.train_range(name)
+            outer_low, outer_high = self.config.outer_range(name)
+            if rng.random() < 0.5:
+                physics[name] = float(rng.uniform(outer_low, low))  # [outer_low, low)
+            else:
+                # Mirrored draw so the value lies in (high, outer_high], never on ``high``.
+                physics[name] = float(outer_high - rng.uniform(0.0, outer_high - high))
+        return physics
+
+    def _halves(self, rng: np.random.Generator, high_factors: frozenset[int]) -> dict[str, float]:
+        physics = {}
+        for i, name in enumerate(FACTORS):
+            low, high = self.config.train_range(name)
+            mid = 0.5 * (low + high)
+            physics[name] = float(rng.uniform(mid, high) if i in high_factors
+                                  else rng.uniform(low, mid))
+        return physics
+
+    def _combinatorial_train(self, rng: np.random.Generator, count: int) -> list[dict[str, Any]]:
+        # Cycle through shuffled blocks of all six training patterns so that every factor's
+        # high half (and low half) appears in training; that needs at least one full block.
+        if count < len(_TRAIN_PATTERNS):
+            raise ConfigError(
+                "train_levels", count,
+                f"an integer >= {len(_TRAIN_PATTERNS)} for the combinatorial split",
+                hint="one level per single-factor-high pattern plus the all-low one, so every "
+                     "half-range is seen in training",
+            )
+        physics = []
+        while len(physics) < count:
+            for index in rng.permutation(len(_TRAIN_PATTERNS)):
+                if len(physics) == count:
+                    break
+                physics.append(self._halves(rng, _TRAIN_PATTERNS[int(index)]))
+        return physics

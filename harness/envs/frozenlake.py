@@ -1,0 +1,225 @@
+"""``gymnasium/frozenlake-maps``: FrozenLake levels that are random N×N maps (G6).
+
+FrozenLake-v1 observes only the state index, so a map would be an unobserved context and
+zero-shot generalisation to new maps ill-posed; :class:`FrozenLakeMapEnv` therefore observes the
+whole map as a one-hot grid. Its episode limit scales with the map (4·N² steps) instead of
+FrozenLake-v1's fixed 100.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.toy_text.frozen_lake import FrozenLakeEnv
+from gymnasium.utils import seeding
+from pydantic import Field, ValidationInfo, field_validator
+
+from harness.envs.base import Level, LevelFamily, make_level
+from harness.errors import ConfigError
+from harness.registry import ENVS, ComponentConfig
+
+FAMILY_ID = "gymnasium/frozenlake-maps"
+# Observation channels, in this order, each an N×N plane flattened row-major.
+CHANNELS: tuple[str, ...] = ("frozen_or_start", "hole", "goal", "agent")
+# Draw budget per requested map: generous for any count the map space can hold, yet bounded
+# so an impossible request fails in well under a second instead of looping.
+_DRAWS_PER_LEVEL = 20
+_EXTRA_DRAWS = 200
+_DEFAULT_TEST_P_OFFSET = 0.1
+_MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1))
+
+
+def is_solvable(rows: Sequence[str]) -> bool:
+    """Whether the goal ``G`` can be reached from the start ``S`` without entering a hole ``H``.
+
+    Breadth-first search over the 4-neighbourhood; moves off the board are not allowed.
+    """
+    size_r, size_c = len(rows), len(rows[0])
+    start = next((r, c) for r, row in enumerate(rows) for c, cell in enumerate(row) if cell == "S")
+    seen = {start}
+    frontier = deque([start])
+    while frontier:
+        r, c = frontier.popleft()
+        if rows[r][c] == "G":
+            return True
+        for dr, dc in _MOVES:
+            nr, nc = r + dr, c + dc
+            if 0 <= nr < size_r and 0 <= nc < size_c and (nr, nc) not in seen \
+                    and rows[nr][nc] != "H":
+                seen.add((nr, nc))
+                frontier.append((nr, nc))
+    return False
+
+
+def draw_map(size: int, p_frozen: float, seed: int) -> list[str] | None:
+    """One attempt of ``generate_random_map(size, p_frozen, seed)``; None when unsolvable.
+
+    ``generate_random_map`` redraws until its map is valid, which never ends for a low
+    ``p_frozen`` on a large board. This makes exactly its first draw (same generator, same
+    calls), so a solvable result equals ``generate_random_map(size, p_frozen, seed)``.
+    """
+    rng, _ = seeding.np_random(seed)
+    board = rng.choice(["F", "H"], (size, size), p=[p_frozen, 1.0 - p_frozen])
+    board[0][0] = "S"
+    board[-1][-1] = "G"
+    rows = ["".join(row) for row in board]
+    return rows if is_solvable(rows) else None
+
+
+class FrozenLakeMapsConfig(ComponentConfig):
+    """Map generator settings.
+
+    ``test_p_frozen`` (frozen-tile probability of the extrapolation split's test maps)
+    defaults to ``p_frozen - 0.1``, i.e. more holes.
+    """
+
+    size: int = Field(4, ge=3, le=12)
+    p_frozen: float = Field(0.8, gt=0.0, lt=1.0)
+    is_slippery: bool = False
+    test_p_frozen: float | None = Field(None, gt=0.0, lt=1.0, validate_default=True)
+
+    @field_validator("test_p_frozen")
+    @classmethod
+    def _resolve_test_p_frozen(cls, value: float | None, info: ValidationInfo) -> float | None:
+        p_frozen = info.data.get("p_frozen")
+        if p_frozen is None:
+            # p_frozen already failed and reports its own error.
+            return value
+        if value is None:
+            value = round(p_frozen - _DEFAULT_TEST_P_OFFSET, 12)
+            if value <= 0.0:
+                raise ValueError(
+                    f"an explicit value in (0, 1): the default p_frozen - 0.1 = {value} is not "
+                    "a probability"
+                )
+        if value == p_frozen:
+            raise ValueError(f"a value in (0, 1) other than p_frozen = {p_frozen}")
+        return value
+
+
+class FrozenLakeMapEnv(FrozenLakeEnv):
+    """FrozenLake on a given map whose observation shows the map and the agent.
+
+    Observation: float32 vector of length 4·N·N, the planes of :data:`CHANNELS` (frozen or
+    start, hole, goal, agent) each flattened row-major; reshape to ``(4, N, N)`` for a CNN.
+    Rewards are floats; ``info["success"]`` is True on the step that reaches the goal.
+    """
+
+    def __init__(self, rows: Sequence[str], is_slippery: bool,
+                 render_mode: str | None = None) -> None:
+        super().__init__(render_mode=render_mode, desc=list(rows), is_slippery=is_slippery)
+        cells = self.desc.ravel()
+        self._cells = cells.size
+        self._is_goal = cells == b"G"
+        # The three map planes never change within a level, so observations start from a
+        # copy of this template and only set the agent's cell.
+        self._template = np.concatenate([
+            (cells == b"F") | (cells == b"S"), cells == b"H", self._is_goal,
+            np.zeros(self._cells, dtype=bool),
+        ]).astype(np.float32)
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (len(CHANNELS) * self._cells,),
+                                                dtype=np.float32)
+
+    def _observe(self, state: int) -> np.ndarray:
+        obs = self._template.copy()
+        obs[3 * self._cells + state] = 1.0
+        return obs
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset to the start cell."""
+        state, info = super().reset(seed=seed, options=options)
+        info["success"] = False
+        return self._observe(state), info
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Move; ``info["success"]`` marks the transition into the goal."""
+        was_at_goal = bool(self._is_goal[self.s])
+        state, reward, terminated, truncated, info = super().step(action)
+        info["success"] = bool(self._is_goal[state]) and not was_at_goal
+        return self._observe(state), float(reward), terminated, truncated, info
+
+
+@ENVS.register(FAMILY_ID, config=FrozenLakeMapsConfig)
+class FrozenLakeMapsFamily(LevelFamily):
+    """FrozenLake levels that are distinct, solvable random maps, observed as one-hot grids.
+
+    Splits (maps from :func:`draw_map` with per-map seeds from the split's streams; unsolvable
+    maps, repeats and test maps equal to a training map are skipped):
+
+    - ``iid``: train and test maps with ``p_frozen``.
+    - ``extrapolation``: train maps with ``p_frozen``, test maps with ``test_p_frozen``.
+    """
+
+    family_id: ClassVar[str] = FAMILY_ID
+    splits: ClassVar[tuple[str, ...]] = ("iid", "extrapolation")
+    has_success: ClassVar[bool] = True
+    reference_return: ClassVar[float] = 1.0
+
+    config: FrozenLakeMapsConfig
+
+    @property
+    def max_episode_steps(self) -> int:  # type: ignore[override]
+        """4·N² steps: enough to cross any N×N map by a winding path."""
+        return 4 * self.config.size**2
+
+    def draw_levels(
+        self,
+        split: str,
+        train_levels: int,
+        test_levels: int,
+        train_rng: np.random.Generator,
+        test_rng: np.random.Generator,
+    ) -> tuple[list[Level], list[Level]]:
+        """Draw distinct solvable maps as the class docstring defines each split."""
+        test_p = self.config.p_frozen if split == "iid" else self.config.test_p_frozen
+        assert test_p is not None  # resolved by the config validator
+        train = self._distinct_maps(train_rng, self.config.p_frozen, train_levels,
+                                    "train_levels", exclude=set())
+        test = self._distinct_maps(test_rng, test_p, test_levels, "test_levels",
+                                   exclude={tuple(rows) for _, rows in train})
+        return [self._level(*m) for m in train], [self._level(*m) for m in test]
+
+    def make_env(self, level: Level) -> gym.Env:
+        """FrozenLake on the level's map, truncated at 4·N² steps."""
+        self._check_level(level)
+        rows = level.params["map"]
+        if len(rows) != self.config.size:
+            raise ValueError(f"level {level.label!r} is {len(rows)}x{len(rows)}; this family "
+                             f"config has size={self.config.size}")
+        env = FrozenLakeMapEnv(rows, is_slippery=level.params["is_slippery"])
+        return gym.wrappers.TimeLimit(env, max_episode_steps=self.max_episode_steps)
+
+    def _level(self, seed: int, rows: list[str]) -> Level:
+        params = {"map": rows, "is_slippery": self.config.is_slippery}
+        return make_level(FAMILY_ID, params, f"map#{seed}")
+
+    def _distinct_maps(
+        self, rng: np.random.Generator, p_frozen: float, count: int, path: str,
+        exclude: set[tuple[str, ...]],
+    ) -> list[tuple[int, list[str]]]:
+        size = self.config.size
+        seen = set(exclude)
+        found: list[tuple[int, list[str]]] = []
+        draws = _DRAWS_PER_LEVEL * count + _EXTRA_DRAWS
+        for _ in range(draws):
+            seed = int(rng.integers(2**31))
+            rows = draw_map(size, p_frozen, seed)
+            if rows is None or tuple(rows) in seen:
+                continue
+            seen.add(tuple(rows))
+            found.append((seed, rows))
+            if len(found) == count:
+                return found
+        raise ConfigError(
+            path, count,
+            f"at most {len(found)}: {draws} draws found only {len(found)} distinct solvable "
+            f"{size}x{size} maps with p_frozen={p_frozen}"
+            + (" not already used for training" if exclude else ""),
+            hint="request fewer levels, or raise size or the frozen-tile probability",
+        )

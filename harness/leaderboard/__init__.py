@@ -1,0 +1,67 @@
+"""Records -> tables -> Markdown, HTML (with inline SVG plots) and CSV.
+
+The leaderboard is rebuilt from the store alone and is byte-identical for the same store::
+
+    from harness.leaderboard import write_leaderboard
+    from harness.store import Store
+
+    with Store.in_results("results", create=False) as store:
+        write_leaderboard(store, Path("results/leaderboard"))
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from harness.leaderboard.render import render_csv, render_html, render_markdown
+from harness.leaderboard.tables import (
+    Cell, CellKey, Leaderboard, Section, build_cells, group_sections,
+)
+from harness.store import Store
+
+__all__ = ["Cell", "CellKey", "Leaderboard", "Section", "build_leaderboard", "write_leaderboard",
+           "MARKDOWN_FILENAME", "CSV_FILENAME", "HTML_FILENAME"]
+
+logger = logging.getLogger(__name__)
+
+MARKDOWN_FILENAME = "leaderboard.md"
+CSV_FILENAME = "leaderboard.csv"
+HTML_FILENAME = "index.html"
+
+
+def build_leaderboard(store: Store) -> Leaderboard:
+    """Summarize every run in ``store`` into (suite, env) sections of cells.
+
+    Args:
+        store: the results store to read; it is not modified.
+
+    Returns:
+        The leaderboard; it has no sections when the store has no runs.
+    """
+    cells = build_cells(store.runs(), store.metrics(), store.curves())
+    return Leaderboard(sections=group_sections(cells))
+
+
+def write_leaderboard(store: Store, out_dir: Path) -> list[Path]:
+    """Write ``leaderboard.md``, ``leaderboard.csv`` and ``index.html`` into ``out_dir``.
+
+    Args:
+        store: the results store to read.
+        out_dir: the output folder, created when missing; existing files are replaced.
+
+    Returns:
+        The paths written, in the order Markdown, CSV, HTML.
+    """
+    board = build_leaderboard(store)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outputs = [(out_dir / MARKDOWN_FILENAME, render_markdown(board)),
+               (out_dir / CSV_FILENAME, render_csv(board)),
+               (out_dir / HTML_FILENAME, render_html(board))]
+    for path, content in outputs:
+        # newline="" keeps "\n" on every platform, so the bytes do not depend on the OS.
+        path.write_text(content, encoding="utf-8", newline="")
+    logger.info("wrote the leaderboard (%d cells, %d runs) to %s", len(board.cells),
+                board.runs_total, out_dir)
+    return [path for path, _ in outputs]

@@ -1,0 +1,262 @@
+"""Leaderboard -> Markdown, CSV and self-contained HTML text.
+
+Renderers are pure: the same :class:`Leaderboard` gives the same bytes (fixed float formats,
+no clock, sorted rows). Every string that comes from the store is user input and is escaped
+for the format it lands in.
+"""
+
+from __future__ import annotations
+
+import csv
+import html
+import io
+import math
+from collections.abc import Sequence
+
+from harness.leaderboard import svg
+from harness.leaderboard.tables import (
+    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, LEARNING_CURVE, Cell, Leaderboard, Section,
+)
+from harness.stats import Summary
+
+TITLE = "Bellwether leaderboard"
+CSV_COLUMNS = ("suite", "env", "agent", "attack", "defense", "metric", "n", "iqm", "ci_low",
+               "ci_high", "mean", "median", "runs_ok", "runs_total")
+NO_RUNS = "No runs in the store yet; run a suite first (`bellwether run <suite.toml>`)."
+MISSING = "—"
+ESTIMATE_HEADER = f"IQM [{CI_LEVEL:.0%} CI]"
+
+
+def format_number(value: float) -> str:
+    """Four significant digits, no exponent below 10^4 in magnitude; NaN prints as ``—``."""
+    if math.isnan(value):
+        return MISSING
+    value += 0.0  # -0.0 -> 0.0
+    if math.isinf(value) or abs(value) >= 1e4:
+        return f"{value:.0f}"
+    return f"{value:.4g}"
+
+
+def format_estimate(summary: Summary | None) -> str:
+    """``IQM [low, high]``; ``—`` without finite values; empty when the metric is absent."""
+    if summary is None:
+        return ""
+    if summary.n == 0:
+        return MISSING
+    return (f"{format_number(summary.value)} "
+            f"[{format_number(summary.ci_low)}, {format_number(summary.ci_high)}]")
+
+
+def format_csv_number(value: float) -> str:
+    """Six significant digits, ``nan`` for a missing value (both parse with ``float``)."""
+    return "nan" if math.isnan(value) else f"{value + 0.0:.6g}"
+
+
+def _describe_statistics() -> str:
+    """The sentence that says how every estimate was computed."""
+    return (f"Each value is the IQM over seeds of the ok runs, with a stratified-bootstrap "
+            f"{CI_LEVEL:.0%} CI ({BOOTSTRAP_REPS} resamples, seed {BOOTSTRAP_SEED}): "
+            f"IQM [low, high].")
+
+
+def _describe_counts(board: Leaderboard) -> str:
+    """``N of M runs ok in K cells``."""
+    return f"{board.runs_ok} of {board.runs_total} runs ok in {len(board.cells)} cells."
+
+
+def _section_title(section: Section) -> str:
+    return f"{section.suite} / {section.env}"
+
+
+def _error_text(error: str) -> str:
+    return error or "(no error text)"
+
+
+# -- Markdown -------------------------------------------------------------------------------
+
+def _md_text(value: str) -> str:
+    """Text safe inside a Markdown table cell: HTML entities for ``<>&``, escaped pipes."""
+    return html.escape(" ".join(value.split()), quote=False).replace("|", "\\|")
+
+
+def _md_row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    return [_md_row([_md_text(h) for h in header]), _md_row(["---"] * len(header)),
+            *(_md_row(row) for row in rows)]
+
+
+def _md_key(cell: Cell) -> list[str]:
+    return [_md_text(cell.key.agent), _md_text(cell.key.attack), _md_text(cell.key.defense)]
+
+
+def _md_section(section: Section) -> list[str]:
+    """The headline table of one (suite, env), followed by its failed runs when any."""
+    names = section.headline_names
+    rows = [[*_md_key(cell), f"{cell.runs_ok}/{cell.runs_total}",
+             *(format_estimate(cell.metric(name)) for name in names)]
+            for cell in section.cells]
+    lines = [f"## {_md_text(_section_title(section))}", "",
+             *_md_table(["agent", "attack", "defense", "runs", *names], rows)]
+    failed = [(cell, run) for cell in section.cells for run in cell.failed]
+    if failed:
+        lines += ["", "**Failed runs**", ""]
+        lines += [f"- {_md_text(cell.key.label)}, seed {run.seed}: **{_md_text(run.status)}**: "
+                  f"{_md_text(_error_text(run.error))}" for cell, run in failed]
+    return lines + [""]
+
+
+def _md_all_metrics(section: Section) -> list[str]:
+    """Every metric of every cell of one (suite, env), one row per cell and metric."""
+    rows = [[*_md_key(cell), _md_text(name), str(summary.n), format_estimate(summary),
+             format_number(summary.mean), format_number(summary.median)]
+            for cell in section.cells for name, summary in cell.metrics]
+    if not rows:
+        return [f"### {_md_text(_section_title(section))}", "", "No metrics recorded.", ""]
+    return [f"### {_md_text(_section_title(section))}", "",
+            *_md_table(["agent", "attack", "defense", "metric", "n", ESTIMATE_HEADER, "mean",
+                       "median"], rows), ""]
+
+
+def render_markdown(board: Leaderboard) -> str:
+    """The leaderboard as Markdown: one headline table per (suite, env), then all metrics."""
+    lines = [f"# {TITLE}", ""]
+    if not board.sections:
+        return "\n".join([*lines, NO_RUNS, ""])
+    lines += [_describe_counts(board), _describe_statistics(), ""]
+    for section in board.sections:
+        lines += _md_section(section)
+    lines += ["## All metrics", ""]
+    for section in board.sections:
+        lines += _md_all_metrics(section)
+    return "\n".join(lines)
+
+
+# -- CSV ------------------------------------------------------------------------------------
+
+def render_csv(board: Leaderboard) -> str:
+    """Long format: one row per cell and metric, columns :data:`CSV_COLUMNS`."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for cell in board.cells:
+        key = cell.key
+        for name, s in cell.metrics:
+            writer.writerow([
+                key.suite, key.env, key.agent, key.attack, key.defense, name, s.n,
+                *(format_csv_number(v) for v in (s.value, s.ci_low, s.ci_high, s.mean, s.median)),
+                cell.runs_ok, cell.runs_total])
+    return buffer.getvalue()
+
+
+# -- HTML -----------------------------------------------------------------------------------
+
+STYLE = """
+body { font-family: system-ui, sans-serif; margin: 2rem auto; max-width: 72rem; color: #222;
+       padding: 0 1rem; }
+h1 { font-size: 1.6rem; } h2 { font-size: 1.25rem; margin-top: 2.5rem; }
+table { border-collapse: collapse; margin: 0.75rem 0; font-size: 0.85rem; }
+th, td { border: 1px solid #ddd; padding: 0.25rem 0.5rem; text-align: left; }
+th { background: #f3f3f3; }
+td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+.ci { color: #777; }
+tr.has-failed td { background: #fdecea; }
+.failed-runs { border-left: 4px solid #c62828; background: #fdecea; padding: 0.5rem 1rem;
+               margin: 0.75rem 0; }
+.failed-runs h3 { margin: 0 0 0.25rem; font-size: 1rem; color: #c62828; }
+.status { font-weight: bold; color: #c62828; }
+.plots { display: flex; flex-wrap: wrap; gap: 1rem; }
+.note { color: #555; }
+svg { max-width: 100%; height: auto; }
+""".strip()
+
+
+def _esc(value: object) -> str:
+    """HTML-escape any value, quotes included (safe in text and attributes)."""
+    return html.escape(str(value), quote=True)
+
+
+def _html_estimate(summary: Summary | None) -> str:
+    if summary is None or summary.n == 0:
+        return f'<td class="num">{_esc(format_estimate(summary))}</td>'
+    return (f'<td class="num">{_esc(format_number(summary.value))} <span class="ci">'
+            f"[{_esc(format_number(summary.ci_low))}, {_esc(format_number(summary.ci_high))}]"
+            f"</span></td>")
+
+
+def _html_table(header: Sequence[str], rows: Sequence[str]) -> list[str]:
+    return ["<table>", "<thead><tr>" + "".join(f"<th>{_esc(h)}</th>" for h in header)
+            + "</tr></thead>", "<tbody>", *rows, "</tbody>", "</table>"]
+
+
+def _html_key(cell: Cell) -> str:
+    return "".join(f"<td>{_esc(v)}</td>" for v in (cell.key.agent, cell.key.attack,
+                                                  cell.key.defense))
+
+
+def _html_headline(section: Section) -> list[str]:
+    names = section.headline_names
+    rows = [('<tr class="has-failed">' if cell.runs_ok < cell.runs_total else "<tr>")
+            + _html_key(cell) + f'<td class="num">{cell.runs_ok}/{cell.runs_total}</td>'
+            + "".join(_html_estimate(cell.metric(name)) for name in names) + "</tr>"
+            for cell in section.cells]
+    return _html_table(["agent", "attack", "defense", "runs", *names], rows)
+
+
+def _html_failed(section: Section) -> list[str]:
+    items = [f"<li>{_esc(cell.key.label)}, seed {run.seed}: "
+             f'<span class="status">{_esc(run.status)}</span>: {_esc(_error_text(run.error))}</li>'
+             for cell in section.cells for run in cell.failed]
+    if not items:
+        return []
+    return ['<div class="failed-runs">', "<h3>Failed runs</h3>", "<ul>", *items, "</ul>",
+            "</div>"]
+
+
+def _html_all_metrics(section: Section) -> list[str]:
+    rows = [f"<tr>{_html_key(cell)}<td>{_esc(name)}</td><td class=\"num\">{summary.n}</td>"
+            f"{_html_estimate(summary)}<td class=\"num\">{_esc(format_number(summary.mean))}</td>"
+            f"<td class=\"num\">{_esc(format_number(summary.median))}</td></tr>"
+            for cell in section.cells for name, summary in cell.metrics]
+    header = ["agent", "attack", "defense", "metric", "n", ESTIMATE_HEADER, "mean", "median"]
+    body = _html_table(header, rows) if rows else ["<p>No metrics recorded.</p>"]
+    return [f"<details><summary>All metrics ({len(rows)})</summary>", *body, "</details>"]
+
+
+def _section_plots(section: Section) -> list[str]:
+    """Learning curves and the train-vs-test dumbbell chart of one (suite, env)."""
+    title = _section_title(section)
+    curves = [(cell.key.label, cell.curve) for cell in section.cells if cell.curve is not None]
+    dumbbells = [(cell.key.label, cell.metric("return/train"), cell.metric("return/test"))
+                 for cell in section.cells]
+    return ['<div class="plots">',
+            svg.learning_curve_chart(curves, f"Learning curves ({LEARNING_CURVE}): {title}"),
+            svg.dumbbell_chart(dumbbells, f"Train vs test return (IQM, {CI_LEVEL:.0%} CI): "
+                                          f"{title}"),
+            "</div>"]
+
+
+def _html_section(index: int, section: Section) -> list[str]:
+    return [f'<section id="section-{index}">', f"<h2>{_esc(_section_title(section))}</h2>",
+            *_html_headline(section), *_html_failed(section), *_section_plots(section),
+            *_html_all_metrics(section), "</section>"]
+
+
+def render_html(board: Leaderboard) -> str:
+    """A self-contained HTML page: inline CSS and SVG, no external resources."""
+    if board.sections:
+        content = [f'<p class="note">{_esc(_describe_counts(board))} '
+                   f"{_esc(_describe_statistics())}</p>",
+                   "<nav><ul>", *(f'<li><a href="#section-{i}">{_esc(_section_title(s))}</a></li>'
+                                  for i, s in enumerate(board.sections)), "</ul></nav>"]
+        for index, section in enumerate(board.sections):
+            content += _html_section(index, section)
+    else:
+        content = [f'<p class="note">{_esc(NO_RUNS)}</p>']
+    return "\n".join([
+        "<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{_esc(TITLE)}</title>", f"<style>\n{STYLE}\n</style>", "</head>", "<body>",
+        f"<h1>{_esc(TITLE)}</h1>", *content, "</body>", "</html>", ""])

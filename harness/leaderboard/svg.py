@@ -1,0 +1,218 @@
+"""Hand-written inline SVG charts for the HTML leaderboard.
+
+Small pure functions that return SVG strings. Coordinates are printed with a fixed number of
+decimals, so the same data always gives the same bytes, and every label is escaped here,
+where it is embedded, because suite and agent names are user input.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+from collections.abc import Callable, Sequence
+
+from harness.leaderboard.tables import CurveBand
+from harness.stats import Summary
+
+# Tableau 10: distinguishable, colour-blind aware; cycles when a section has more cells.
+PALETTE = ("#4e79a7", "#f28e2b", "#e15759", "#76b7b2", "#59a14f",
+           "#edc948", "#b07aa1", "#ff9da7", "#9c755f", "#bab0ac")
+FONT = 'font-family="sans-serif" font-size="11"'
+WIDTH = 640
+
+
+def colour(index: int) -> str:
+    """The palette colour of the ``index``-th series."""
+    return PALETTE[index % len(PALETTE)]
+
+
+def num(value: float) -> str:
+    """A pixel coordinate with one decimal; ``-0.0`` prints as ``0.0``."""
+    return f"{round(value, 1) + 0.0:.1f}"
+
+
+def tick_label(value: float) -> str:
+    """A short axis label: ``2500``, ``50k``, ``1.5M``, ``0.25``."""
+    value = round(value, 10) + 0.0
+    if abs(value) >= 1e6:
+        return f"{value / 1e6:g}M"
+    if abs(value) >= 1e4:
+        return f"{value / 1e3:g}k"
+    return f"{value:g}"
+
+
+def nice_ticks(low: float, high: float, count: int = 5) -> tuple[float, float, tuple[float, ...]]:
+    """An axis range covering [low, high] with round tick values (steps of 1, 2 or 5 × 10^k).
+
+    Returns:
+        ``(axis_low, axis_high, ticks)`` with the axis ends on ticks.
+    """
+    if high <= low:
+        pad = abs(low) * 0.1 or 1.0
+        low, high = low - pad, high + pad
+    raw = (high - low) / count
+    magnitude = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * magnitude for m in (1, 2, 5, 10) if m * magnitude >= raw)
+    first, last = math.floor(low / step), math.ceil(high / step)
+    ticks = tuple(k * step for k in range(first, last + 1))
+    return ticks[0], ticks[-1], ticks
+
+
+def scale(value: float, low: float, high: float, start: float, end: float) -> float:
+    """Map ``value`` from [low, high] to pixels [start, end] (``end < start`` flips the axis)."""
+    return start + (value - low) / (high - low) * (end - start)
+
+
+def text(x: float, y: float, content: str, anchor: str = "start", extra: str = "") -> str:
+    """An escaped ``<text>`` element."""
+    return (f'<text x="{num(x)}" y="{num(y)}" text-anchor="{anchor}"{extra}>'
+            f"{html.escape(content)}</text>")
+
+
+def frame(width: float, height: float, title: str, body: Sequence[str]) -> str:
+    """The ``<svg>`` root with an accessible title, a visible title line and ``body``."""
+    label = html.escape(title)
+    return "\n".join([
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{num(width)}" height="{num(height)}" '
+        f'viewBox="0 0 {num(width)} {num(height)}" role="img" aria-label="{label}" {FONT}>',
+        f"<title>{label}</title>",
+        text(8, 18, title, extra=' font-weight="bold" font-size="13"'),
+        *body,
+        "</svg>"])
+
+
+def no_data_chart(title: str) -> str:
+    """A small chart that says "no data", for sections without the plotted values."""
+    return frame(WIDTH, 70, title, [text(WIDTH / 2, 48, "no data", anchor="middle",
+                                         extra=' fill="#777"')])
+
+
+def _points(xs: Sequence[float], ys: Sequence[float]) -> str:
+    return " ".join(f"{num(x)},{num(y)}" for x, y in zip(xs, ys))
+
+
+def learning_curve_chart(
+    series: Sequence[tuple[str, CurveBand]], title: str,
+    x_label: str = "environment frames", y_label: str = "episode return",
+) -> str:
+    """Mean learning curves with min-max bands across seeds, one colour per series, legend below.
+
+    Args:
+        series: ``(label, band)`` per cell, drawn in this order.
+        title: the chart title.
+        x_label: x-axis caption.
+        y_label: y-axis caption.
+
+    Returns:
+        An SVG string; the "no data" chart when ``series`` is empty.
+    """
+    if not series:
+        return no_data_chart(title)
+    left, right, top, bottom = 64.0, WIDTH - 16.0, 36.0, 276.0
+    steps = [s for _, band in series for s in band.steps]
+    values = [v for _, band in series for v in (*band.low, *band.high)]
+    x_low, x_high, x_ticks = nice_ticks(min(steps), max(steps))
+    y_low, y_high, y_ticks = nice_ticks(min(values), max(values))
+
+    def px(step: float) -> float:
+        return scale(step, x_low, x_high, left, right)
+
+    def py(value: float) -> float:
+        return scale(value, y_low, y_high, bottom, top)
+
+    body = [f'<rect x="{num(left)}" y="{num(top)}" width="{num(right - left)}" '
+            f'height="{num(bottom - top)}" fill="none" stroke="#999"/>']
+    for tick in y_ticks:
+        body.append(f'<line x1="{num(left)}" y1="{num(py(tick))}" x2="{num(right)}" '
+                    f'y2="{num(py(tick))}" stroke="#e5e5e5"/>')
+        body.append(text(left - 6, py(tick) + 4, tick_label(tick), anchor="end"))
+    for tick in x_ticks:
+        body.append(text(px(tick), bottom + 16, tick_label(tick), anchor="middle"))
+    body.append(text((left + right) / 2, bottom + 34, x_label, anchor="middle"))
+    body.append(text(14, (top + bottom) / 2, y_label, anchor="middle",
+                     extra=f' transform="rotate(-90 14 {num((top + bottom) / 2)})"'))
+    for index, (label, band) in enumerate(series):
+        hue = colour(index)
+        xs = [px(s) for s in band.steps]
+        if len(xs) == 1:
+            body.append(f'<circle cx="{num(xs[0])}" cy="{num(py(band.mean[0]))}" r="3" '
+                        f'fill="{hue}"/>')
+        else:
+            outline = _points(xs + xs[::-1], [py(v) for v in (*band.high, *band.low[::-1])])
+            body.append(f'<polygon points="{outline}" fill="{hue}" fill-opacity="0.18" '
+                        f'stroke="none"/>')
+            body.append(f'<polyline points="{_points(xs, [py(v) for v in band.mean])}" '
+                        f'fill="none" stroke="{hue}" stroke-width="1.8"/>')
+        legend_y = bottom + 52 + 18 * index
+        body.append(f'<rect x="{num(left)}" y="{num(legend_y - 10)}" width="12" height="12" '
+                    f'fill="{hue}"/>')
+        body.append(text(left + 18, legend_y, label))
+    return frame(WIDTH, bottom + 52 + 18 * len(series), title, body)
+
+
+def _whisker(summary: Summary, y: float, px: Callable[[float], float], hue: str) -> list[str]:
+    if not (math.isfinite(summary.ci_low) and math.isfinite(summary.ci_high)):
+        return []
+    x0, x1 = px(summary.ci_low), px(summary.ci_high)
+    return [f'<line x1="{num(x0)}" y1="{num(y)}" x2="{num(x1)}" y2="{num(y)}" stroke="{hue}" '
+            f'stroke-width="1.5"/>',
+            *(f'<line x1="{num(x)}" y1="{num(y - 3)}" x2="{num(x)}" y2="{num(y + 3)}" '
+              f'stroke="{hue}" stroke-width="1.5"/>' for x in (x0, x1))]
+
+
+def dumbbell_chart(
+    rows: Sequence[tuple[str, Summary | None, Summary | None]], title: str,
+    names: tuple[str, str] = ("return/train", "return/test"),
+) -> str:
+    """Two estimates per row (circle and square) with CI whiskers, joined by a line.
+
+    Args:
+        rows: ``(label, first, second)`` per cell; a missing or non-finite estimate is skipped.
+        title: the chart title.
+        names: legend names of the first and second estimate.
+
+    Returns:
+        An SVG string; the "no data" chart when no row has a finite estimate.
+    """
+    def finite(summary: Summary | None) -> Summary | None:
+        return summary if summary is not None and math.isfinite(summary.value) else None
+
+    drawn = [(label, finite(first), finite(second)) for label, first, second in rows]
+    drawn = [row for row in drawn if row[1] is not None or row[2] is not None]
+    if not drawn:
+        return no_data_chart(title)
+    left = min(max(12.0 + 6.5 * max(len(label) for label, _, _ in drawn), 90.0), 320.0)
+    right, top, row_h = left + 420.0, 48.0, 26.0
+    bottom = top + row_h * len(drawn)
+    extent = [v for _, *pair in drawn for s in pair if s is not None
+              for v in (s.value, s.ci_low, s.ci_high) if math.isfinite(v)]
+    x_low, x_high, x_ticks = nice_ticks(min(extent), max(extent))
+
+    def px(value: float) -> float:
+        return scale(value, x_low, x_high, left, right)
+
+    hues = (PALETTE[0], PALETTE[2])
+    body = [f'<circle cx="{num(left + 5)}" cy="32" r="4.5" fill="{hues[0]}"/>',
+            text(left + 14, 36, names[0]),
+            f'<rect x="{num(left + 130)}" y="28" width="8" height="8" fill="{hues[1]}"/>',
+            text(left + 144, 36, names[1])]
+    for tick in x_ticks:
+        body.append(f'<line x1="{num(px(tick))}" y1="{num(top)}" x2="{num(px(tick))}" '
+                    f'y2="{num(bottom)}" stroke="#e5e5e5"/>')
+        body.append(text(px(tick), bottom + 16, tick_label(tick), anchor="middle"))
+    for index, (label, first, second) in enumerate(drawn):
+        y = top + row_h * index + row_h / 2
+        body.append(text(left - 8, y + 4, label, anchor="end"))
+        if first is not None and second is not None:
+            body.append(f'<line x1="{num(px(first.value))}" y1="{num(y)}" '
+                        f'x2="{num(px(second.value))}" y2="{num(y)}" stroke="#bbb" '
+                        f'stroke-width="3"/>')
+        if first is not None:
+            body.extend(_whisker(first, y - 4, px, hues[0]))
+            body.append(f'<circle cx="{num(px(first.value))}" cy="{num(y)}" r="4.5" '
+                        f'fill="{hues[0]}"/>')
+        if second is not None:
+            body.extend(_whisker(second, y + 4, px, hues[1]))
+            body.append(f'<rect x="{num(px(second.value) - 4)}" y="{num(y - 4)}" width="8" '
+                        f'height="8" fill="{hues[1]}"/>')
+    return frame(right + 20, bottom + 28, title, body)

@@ -1,0 +1,257 @@
+"""Store rows -> per-cell summaries: the data every leaderboard format renders.
+
+A *cell* is one (suite, env, agent, attack, defense) combination; its seeds are the samples.
+Everything here is sorted explicitly, so the same store always gives the same tables.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from itertools import groupby
+from typing import Any
+
+import numpy as np
+
+from harness.stats import Summary, summarize
+
+LEARNING_CURVE = "train/episode_return"
+"""The curve drawn as the learning curve (step = environment frames)."""
+
+HEADLINE_METRICS = (
+    "return/train", "return/test", "gap", "gap/normalized", "return/test/cvar10",
+    "success/train", "success/test", "q/overestimation", "cost/frames_per_s",
+)
+"""Metrics shown as columns of the main table, in this order, when a section has them."""
+
+BOOTSTRAP_REPS = 2000
+BOOTSTRAP_SEED = 0
+CI_LEVEL = 0.95
+
+# Plotting thousands of per-episode points per run adds bytes, not information.
+MAX_CURVE_POINTS = 200
+
+
+@dataclass(frozen=True, order=True)
+class CellKey:
+    """What identifies a leaderboard cell; ordering is the row order."""
+
+    suite: str
+    env: str
+    agent: str
+    attack: str
+    defense: str
+
+    @property
+    def label(self) -> str:
+        """``agent / attack / defense``, the same order as the table columns."""
+        return f"{self.agent} / {self.attack} / {self.defense}"
+
+
+@dataclass(frozen=True, order=True)
+class FailedRun:
+    """A run of a cell that did not finish ``ok``; ``error`` is the first line of its error."""
+
+    seed: int
+    status: str
+    error: str
+
+
+@dataclass(frozen=True)
+class CurveBand:
+    """A learning curve across seeds: mean with a min-max band, all arrays ``[n_points]``."""
+
+    steps: tuple[float, ...]
+    mean: tuple[float, ...]
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One row of the leaderboard.
+
+    Attributes:
+        key: suite, env, agent, attack, defense.
+        runs_ok: runs with status ``ok`` (the samples of every summary).
+        runs_total: all runs of the cell in the store.
+        metrics: ``(name, summary)`` pairs sorted by name, for every metric of any run.
+        failed: runs with status ``failed`` or ``diverged``, sorted by seed.
+        curve: the learning curve of the ok runs, or None when they logged none.
+    """
+
+    key: CellKey
+    runs_ok: int
+    runs_total: int
+    metrics: tuple[tuple[str, Summary], ...]
+    failed: tuple[FailedRun, ...]
+    curve: CurveBand | None
+
+    def metric(self, name: str) -> Summary | None:
+        """The summary of ``name``, or None when no run of the cell has it."""
+        return dict(self.metrics).get(name)
+
+
+@dataclass(frozen=True)
+class Section:
+    """The cells of one (suite, env), in row order."""
+
+    suite: str
+    env: str
+    cells: tuple[Cell, ...]
+
+    @property
+    def metric_names(self) -> tuple[str, ...]:
+        """Every metric of any cell in the section, sorted."""
+        return tuple(sorted({name for cell in self.cells for name, _ in cell.metrics}))
+
+    @property
+    def headline_names(self) -> tuple[str, ...]:
+        """The headline metrics that some cell of the section has, in headline order."""
+        present = set(self.metric_names)
+        return tuple(name for name in HEADLINE_METRICS if name in present)
+
+
+@dataclass(frozen=True)
+class Leaderboard:
+    """All cells of a store, grouped into (suite, env) sections in sorted order."""
+
+    sections: tuple[Section, ...]
+
+    @property
+    def cells(self) -> tuple[Cell, ...]:
+        """Every cell, in row order."""
+        return tuple(cell for section in self.sections for cell in section.cells)
+
+    @property
+    def runs_total(self) -> int:
+        """Number of runs in the store."""
+        return sum(cell.runs_total for cell in self.cells)
+
+    @property
+    def runs_ok(self) -> int:
+        """Number of runs with status ``ok``."""
+        return sum(cell.runs_ok for cell in self.cells)
+
+
+def cell_key(run: Mapping[str, Any]) -> CellKey:
+    """The cell of a ``runs`` row; a missing attack or defense is ``none``."""
+    return CellKey(
+        suite=str(run["suite"]), env=str(run["env"]), agent=str(run["agent"]),
+        attack=str(run.get("attack") or "none"), defense=str(run.get("defense") or "none"))
+
+
+def first_line(text: str | None) -> str:
+    """The first non-empty line of an error text, stripped; empty when there is none."""
+    for line in (text or "").splitlines():
+        if line.strip():
+            return line.strip()
+    return ""
+
+
+def summarize_metrics(
+    runs: Sequence[Mapping[str, Any]], metrics: Mapping[str, Mapping[str, float]],
+) -> tuple[tuple[str, Summary], ...]:
+    """Summaries over the ``ok`` runs of every metric that any of ``runs`` has.
+
+    A metric that only failed runs report still gets a row (with n = 0), so it stays visible.
+    """
+    names = sorted({name for run in runs for name in metrics.get(run["run_id"], {})})
+    ok_ids = [run["run_id"] for run in runs if run["status"] == "ok"]
+    return tuple(
+        (name, summarize([metrics.get(run_id, {}).get(name, np.nan) for run_id in ok_ids],
+                         stat="iqm", reps=BOOTSTRAP_REPS, alpha=1.0 - CI_LEVEL,
+                         seed=BOOTSTRAP_SEED))
+        for name in names)
+
+
+def failed_runs(runs: Iterable[Mapping[str, Any]]) -> tuple[FailedRun, ...]:
+    """The runs that did not finish ``ok``, sorted by (seed, status, error)."""
+    return tuple(sorted(
+        FailedRun(seed=int(run["seed"]), status=str(run["status"]),
+                  error=first_line(run.get("error")))
+        for run in runs if run["status"] != "ok"))
+
+
+def curve_band(
+    per_seed: Sequence[Sequence[tuple[int, float]]], max_points: int = MAX_CURVE_POINTS,
+) -> CurveBand | None:
+    """Mean and min-max band of learning curves across seeds.
+
+    Seeds often log at different frames (episode ends), so each seed is linearly interpolated
+    onto a common grid inside its own logged range and never extrapolated; when all seeds log
+    the same steps this is exactly the mean at each step.
+
+    Args:
+        per_seed: for each seed, ``(step, value)`` points sorted by step.
+        max_points: the grid is the union of logged steps, or this many evenly spaced steps
+            when the union is larger.
+
+    Returns:
+        The band, or None when no seed has a finite point.
+    """
+    curves = []
+    for points in per_seed:
+        steps = np.array([s for s, v in points if np.isfinite(v)], dtype=float)
+        values = np.array([v for s, v in points if np.isfinite(v)], dtype=float)
+        if steps.size:
+            curves.append((steps, values))
+    if not curves:
+        return None
+    grid = np.unique(np.concatenate([steps for steps, _ in curves]))
+    if grid.size > max_points:
+        grid = np.linspace(grid[0], grid[-1], max_points)
+    stacked = np.full((len(curves), grid.size), np.nan)            # [n_seeds, n_points]
+    for row, (steps, values) in enumerate(curves):
+        inside = (grid >= steps[0]) & (grid <= steps[-1])
+        stacked[row, inside] = np.interp(grid[inside], steps, values)
+    return CurveBand(
+        steps=tuple(float(s) for s in grid),
+        mean=tuple(float(v) for v in np.nanmean(stacked, axis=0)),
+        low=tuple(float(v) for v in np.nanmin(stacked, axis=0)),
+        high=tuple(float(v) for v in np.nanmax(stacked, axis=0)))
+
+
+def _learning_curve(
+    runs: Sequence[Mapping[str, Any]], curves: Mapping[str, Sequence[tuple[int, str, float]]],
+) -> CurveBand | None:
+    per_seed = [
+        [(step, value) for step, name, value in curves.get(run["run_id"], ())
+         if name == LEARNING_CURVE]
+        for run in runs if run["status"] == "ok"]
+    return curve_band([sorted(points) for points in per_seed])
+
+
+def build_cells(
+    runs: Sequence[Mapping[str, Any]],
+    metrics: Mapping[str, Mapping[str, float]],
+    curves: Mapping[str, Sequence[tuple[int, str, float]]],
+) -> tuple[Cell, ...]:
+    """Group ``runs`` rows into cells, sorted by cell key.
+
+    Args:
+        runs: rows of the ``runs`` table (``Store.runs()``).
+        metrics: ``run_id -> {name: value}`` (``Store.metrics()``).
+        curves: ``run_id -> [(step, name, value)]`` (``Store.curves()``).
+    """
+    ordered = sorted(runs, key=lambda run: (cell_key(run), int(run["seed"]), str(run["run_id"])))
+    cells = []
+    for key, group in groupby(ordered, key=cell_key):
+        members = list(group)
+        cells.append(Cell(
+            key=key,
+            runs_ok=sum(run["status"] == "ok" for run in members),
+            runs_total=len(members),
+            metrics=summarize_metrics(members, metrics),
+            failed=failed_runs(members),
+            curve=_learning_curve(members, curves)))
+    return tuple(cells)
+
+
+def group_sections(cells: Iterable[Cell]) -> tuple[Section, ...]:
+    """Group cells sorted by key into one section per (suite, env)."""
+    return tuple(
+        Section(suite=suite, env=env, cells=tuple(group))
+        for (suite, env), group in groupby(
+            sorted(cells, key=lambda cell: cell.key),
+            key=lambda cell: (cell.key.suite, cell.key.env)))

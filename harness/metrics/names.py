@@ -1,0 +1,25 @@
+"""The metric names Bellwether writes (DESIGN.md "Metric names"); used to validate suites."""
+
+from __future__ import annotations
+
+import re
+
+GENERALIZATION_METRICS = (
+    "return/train", "return/test", "gap", "gap/normalized", "return/test/cvar10",
+    "success/train", "success/test", "return/random/train", "return/random/test",
+)
+SECURITY_METRICS = (
+    "attack/impact", "attack/brr", "attack/asr", "attack/asr_corrected",
+    "attack/budget_written", "attack/budget_consumed", "defense/cpr", "defense/recovery",
+)
+COST_METRICS = ("q/overestimation", "td/clean", "cost/wall_s", "cost/frames_per_s", "cost/train_s",
+                "cost/eval_s")
+DETECTOR_METRICS = ("auroc", "auprc", "tpr@1%fpr", "tpr@0.1%fpr", "pcr", "delay_frames")
+
+KNOWN_METRICS = GENERALIZATION_METRICS + SECURITY_METRICS + COST_METRICS
+_DETECT = re.compile(r"^detect/[^/]+/(" + "|".join(re.escape(m) for m in DETECTOR_METRICS) + r")$")
+
+
+def is_known_metric(name: str) -> bool:
+    """True for a fixed metric name or ``detect/<detector>/<detector metric>``."""
+    return name in KNOWN_METRICS or bool(_DETECT.match(name))

@@ -1,0 +1,153 @@
+"""``run_one(spec) -> RunRecord``: the only step with side effects on RNGs and envs."""
+
+from __future__ import annotations
+
+import logging
+import platform
+import random
+import time
+import traceback
+from collections.abc import Callable
+from datetime import datetime, timezone
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from harness.agents import DivergedError
+from harness.envs import MultiLevelEnv, Split, build_split
+from harness.metrics.generalization import generalization_metrics, overestimation
+from harness.record import RunRecord
+from harness.registry import AGENTS, CRITICS, load_builtin_components
+from harness.runner.evaluate import evaluate_levels
+from harness.suite import RunSpec, package_versions
+
+log = logging.getLogger(__name__)
+
+# Reset-seed blocks, disjoint so that evaluation never replays a training start state.
+_TRAIN_SEED_BLOCK = 0
+_EVAL_SEED_BLOCK = 1_000_000_007
+_RANDOM_SEED_BLOCK = 2_000_000_011
+
+ProgressFn = Callable[[int], None]
+
+
+def run_one(spec: RunSpec, progress: ProgressFn | None = None) -> RunRecord:
+    """Train and evaluate one run; never raises for a failure inside the run.
+
+    Every RNG (python, numpy, torch, the envs) is seeded from ``spec.seed``, and torch runs
+    on one thread, so the same spec gives the same metrics in any executor.
+
+    Args:
+        spec: the fully resolved run.
+        progress: called with the number of frames collected so far.
+
+    Returns:
+        A record with status ``ok``, ``failed`` (an exception, its text in ``error``) or
+        ``diverged`` (the loss became NaN/inf).
+    """
+    started = _now()
+    status, error = "ok", None
+    metrics: dict[str, float] = {}
+    curves: list[tuple[int, str, float]] = []
+    try:
+        metrics, curves = _train_and_evaluate(spec, progress)
+    except DivergedError as exc:
+        status, error = "diverged", str(exc)
+    except Exception as exc:  # noqa: BLE001 - a crash in one run must not lose the others
+        status = "failed"
+        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+        log.warning("run %s failed: %s", spec.describe(), exc)
+    return RunRecord(
+        run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
+        attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
+        spec_json=spec.canonical_json(), status=status, error=error, started_at=started,
+        finished_at=_now(), provenance=provenance(), metrics=metrics, curves=curves)
+
+
+def provenance() -> dict[str, object]:
+    """Versions and machine facts stored with every run."""
+    return {"versions": package_versions(), "python": platform.python_version(),
+            "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
+
+
+def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None
+                        ) -> tuple[dict[str, float], list[tuple[int, str, float]]]:
+    load_builtin_components()
+    wall_start = time.perf_counter()
+    _seed_everything(spec.seed)
+    split = build_split(spec.env.id, spec.env.split, spec.env.train_levels, spec.env.test_levels,
+                        seed=spec.env.level_seed, **spec.env.params)
+    agent = _build_agent(spec, split)
+    envs = _training_envs(split, agent.config.num_envs)
+    try:
+        stats = agent.train(envs, seed=spec.seed * 1000 + _TRAIN_SEED_BLOCK, progress=progress)
+    finally:
+        envs.close()
+    eval_start = time.perf_counter()
+    metrics = _evaluate(spec, split, agent)
+    residuals = agent.td_residuals()
+    metrics.update({
+        "td/clean": float(np.mean(residuals)) if residuals.size else float("nan"),
+        "cost/train_s": stats.train_s,
+        "cost/eval_s": time.perf_counter() - eval_start,
+        "cost/frames_per_s": stats.frames / stats.train_s if stats.train_s > 0 else float("nan"),
+        "cost/wall_s": time.perf_counter() - wall_start,
+    })
+    return metrics, stats.curves
+
+
+def _build_agent(spec: RunSpec, split: Split):  # noqa: ANN202 - any registered agent
+    probe = split.make_env(split.train[0])
+    observation_shape = tuple(probe.observation_space.shape)
+    num_actions = int(probe.action_space.n)
+    probe.close()
+    critic_entry = CRITICS.get(spec.agent.critic.id)
+    body = critic_entry.cls(critic_entry.config.model_validate(spec.agent.critic.params),
+                            observation_shape)
+    agent_entry = AGENTS.get(spec.agent.id)
+    config = agent_entry.config.model_validate(spec.agent.params)
+    return agent_entry.cls(config, body, observation_shape, num_actions,
+                           total_frames=spec.budget.frames, seed=spec.seed)
+
+
+def _training_envs(split: Split, num_envs: int) -> gym.vector.VectorEnv:
+    """``num_envs`` level samplers over the training levels; each episode draws a level."""
+    def make() -> gym.Env:
+        return MultiLevelEnv(split.make_env, split.train)
+
+    return gym.vector.SyncVectorEnv([make] * num_envs,
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def _evaluate(spec: RunSpec, split: Split, agent) -> dict[str, float]:  # noqa: ANN001
+    episodes = spec.budget.eval_episodes
+    gamma = agent.config.gamma
+    eval_seed = spec.seed * 1000 + _EVAL_SEED_BLOCK
+    random_seed = spec.seed * 1000 + _RANDOM_SEED_BLOCK
+    greedy = {name: evaluate_levels(split.make_env, levels, episodes, eval_seed, gamma,
+                                    agent.q_values)
+              for name, levels in (("train", split.train), ("test", split.test))}
+    uniform = {name: evaluate_levels(split.make_env, levels, episodes, random_seed, gamma, None)
+               for name, levels in (("train", split.train), ("test", split.test))}
+    metrics = generalization_metrics(greedy["train"].returns, greedy["test"].returns,
+                                     uniform["train"].returns, uniform["test"].returns,
+                                     split.reference_return)
+    if split.has_success:
+        metrics["success/train"] = float(np.mean(greedy["train"].successes))
+        metrics["success/test"] = float(np.mean(greedy["test"].successes))
+    metrics["q/overestimation"] = overestimation(
+        np.concatenate([greedy[k].q_start.ravel() for k in ("train", "test")]),
+        np.concatenate([greedy[k].discounted.ravel() for k in ("train", "test")]))
+    return metrics
+
+
+def _seed_everything(seed: int) -> None:
+    torch.set_num_threads(1)
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")

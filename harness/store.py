@@ -1,0 +1,182 @@
+"""SQLite results store (WAL), schema-versioned; see DESIGN.md "Store schema".
+
+Only the driver process writes. A run's rows are written in one transaction, so a killed
+suite never leaves half a run.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from harness.record import RunRecord
+
+SCHEMA_VERSION = 1
+STORE_FILENAME = "bellwether.sqlite"
+
+_SCHEMA = """
+create table if not exists meta (key text primary key, value text not null);
+create table if not exists runs (
+    run_id text primary key, suite text not null, env text not null, agent text not null,
+    attack text not null default 'none', defense text not null default 'none',
+    seed integer not null, spec_json text not null,
+    status text not null check (status in ('ok', 'failed', 'diverged')),
+    error text, started_at text, finished_at text, provenance_json text not null
+);
+create table if not exists metrics (
+    run_id text not null references runs(run_id) on delete cascade,
+    name text not null, value real, primary key (run_id, name)
+);
+create table if not exists curves (
+    run_id text not null references runs(run_id) on delete cascade,
+    step integer not null, name text not null, value real
+);
+create index if not exists curves_run on curves(run_id, name, step);
+"""
+
+
+class StoreError(RuntimeError):
+    """The store cannot be opened or written (wrong schema version, unwritable folder)."""
+
+
+class Store:
+    """The results database at ``<results>/bellwether.sqlite``.
+
+    Args:
+        path: the database file. Its folder is created when ``create`` is true.
+        create: create the file and schema when missing; otherwise a missing file raises.
+    """
+
+    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+        self.path = Path(path)
+        if not self.path.exists() and not create:
+            raise StoreError(f"{self.path}: no results store here (run a suite first)")
+        try:
+            if create:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._con = sqlite3.connect(self.path, isolation_level=None)
+        except (OSError, sqlite3.Error) as exc:
+            raise StoreError(f"{self.path}: cannot open the results store ({exc})") from None
+        self._con.execute("pragma foreign_keys = on")
+        try:
+            self._con.execute("pragma journal_mode = wal")
+            self._init_schema()
+        except sqlite3.Error as exc:
+            raise StoreError(f"{self.path}: cannot write the results store ({exc})") from None
+
+    @classmethod
+    def in_results(cls, results_dir: str | Path, *, create: bool = True) -> Store:
+        return cls(Path(results_dir) / STORE_FILENAME, create=create)
+
+    def _init_schema(self) -> None:
+        row = None
+        has_meta = self._con.execute(
+            "select 1 from sqlite_master where type='table' and name='meta'").fetchone()
+        if has_meta:
+            row = self._con.execute("select value from meta where key='schema_version'").fetchone()
+        if row is not None and int(row[0]) > SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.path}: store schema version {row[0]} is newer than this Bellwether "
+                f"supports ({SCHEMA_VERSION}); upgrade Bellwether or use another --results folder")
+        with self._transaction():
+            for statement in _SCHEMA.split(";"):
+                if statement.strip():
+                    self._con.execute(statement)
+            self._con.execute("insert or ignore into meta(key, value) values ('schema_version', ?)",
+                              (str(SCHEMA_VERSION),))
+
+    def _transaction(self) -> _Transaction:
+        return _Transaction(self._con)
+
+    def close(self) -> None:
+        self._con.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- writing -------------------------------------------------------------------------
+
+    def write_record(self, record: RunRecord) -> None:
+        """Insert or replace one run with its metrics and curves, in one transaction."""
+        with self._transaction():
+            self._con.execute("delete from metrics where run_id = ?", (record.run_id,))
+            self._con.execute("delete from curves where run_id = ?", (record.run_id,))
+            self._con.execute(
+                "insert or replace into runs values (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                (record.run_id, record.suite, record.env, record.agent, record.attack,
+                 record.defense, record.seed, record.spec_json, record.status, record.error,
+                 record.started_at, record.finished_at,
+                 json.dumps(record.provenance, sort_keys=True)))
+            self._con.executemany(
+                "insert into metrics values (?,?,?)",
+                [(record.run_id, k, _finite_or_none(v)) for k, v in sorted(record.metrics.items())])
+            self._con.executemany(
+                "insert into curves values (?,?,?,?)",
+                [(record.run_id, int(s), n, _finite_or_none(v)) for s, n, v in record.curves])
+
+    def write_metrics(self, run_id: str, metrics: dict[str, float]) -> None:
+        """Add or replace derived metrics of an existing run (cross-run metrics)."""
+        with self._transaction():
+            self._con.executemany(
+                "insert or replace into metrics values (?,?,?)",
+                [(run_id, k, _finite_or_none(v)) for k, v in sorted(metrics.items())])
+
+    # -- reading -------------------------------------------------------------------------
+
+    def status_of(self, run_ids: Iterable[str]) -> dict[str, str]:
+        """Status of each of ``run_ids`` that the store holds."""
+        ids = list(run_ids)
+        out: dict[str, str] = {}
+        for i in range(0, len(ids), 500):
+            chunk = ids[i:i + 500]
+            marks = ",".join("?" * len(chunk))
+            out.update(self._con.execute(
+                f"select run_id, status from runs where run_id in ({marks})", chunk).fetchall())
+        return out
+
+    def runs(self) -> list[dict[str, Any]]:
+        """All runs as dicts of the ``runs`` columns, sorted by (suite, env, agent, attack,
+        defense, seed, run_id)."""
+        cur = self._con.execute(
+            "select * from runs order by suite, env, agent, attack, defense, seed, run_id")
+        cols = [c[0] for c in cur.description]
+        return [dict(zip(cols, row)) for row in cur.fetchall()]
+
+    def metrics(self) -> dict[str, dict[str, float]]:
+        """``run_id -> {metric name: value}``; NaN where the stored value is NULL."""
+        out: dict[str, dict[str, float]] = {}
+        for run_id, name, value in self._con.execute(
+                "select run_id, name, value from metrics order by run_id, name"):
+            out.setdefault(run_id, {})[name] = float("nan") if value is None else float(value)
+        return out
+
+    def curves(self) -> dict[str, list[tuple[int, str, float]]]:
+        """``run_id -> [(step, name, value), ...]`` sorted by name then step."""
+        out: dict[str, list[tuple[int, str, float]]] = {}
+        for run_id, step, name, value in self._con.execute(
+                "select run_id, step, name, value from curves order by run_id, name, step"):
+            out.setdefault(run_id, []).append(
+                (int(step), name, float("nan") if value is None else float(value)))
+        return out
+
+
+class _Transaction:
+    def __init__(self, con: sqlite3.Connection) -> None:
+        self._con = con
+
+    def __enter__(self) -> None:
+        self._con.execute("begin immediate")
+
+    def __exit__(self, exc_type: object, *rest: object) -> None:
+        self._con.execute("rollback" if exc_type else "commit")
+
+
+def _finite_or_none(value: float) -> float | None:
+    value = float(value)
+    return value if value == value and abs(value) != float("inf") else None

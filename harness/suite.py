@@ -1,0 +1,458 @@
+"""TOML suite schema, strict loading and expansion into RunSpecs (DESIGN.md "Suite files").
+
+``load_suite(path)`` parses and validates a whole suite — structure, component ids, every
+component's params, level splits and cross-component capabilities — before anything is
+built, raising a located :class:`~harness.errors.ConfigError`. ``expand(suite)`` turns it
+into the run matrix env × agent × (none + attacks) × (no defense + defenses) × seed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from collections.abc import Iterable, Mapping
+from functools import cached_property
+from importlib import metadata
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from harness.errors import ConfigError
+from harness.metrics.names import is_known_metric
+from harness.registry import (
+    AGENTS,
+    CRITICS,
+    DETECTORS,
+    ENVS,
+    REGULARIZERS,
+    Registry,
+    config_error_from_validation,
+    load_builtin_components,
+)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+Label = Annotated[str, Field(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.+\-\[\]=,@ ]+$")]
+
+
+class SuiteSection(_Strict):
+    """``[suite]``: the suite's name and seeds (a list, or n meaning 0..n-1)."""
+
+    name: Label
+    seeds: list[Annotated[int, Field(ge=0)]] | Annotated[int, Field(ge=1, le=1000)]
+    description: str = ""
+
+    @field_validator("seeds")
+    @classmethod
+    def _unique_seeds(cls, seeds: list[int] | int) -> list[int] | int:
+        if isinstance(seeds, list) and (not seeds or len(set(seeds)) != len(seeds)):
+            raise ValueError("a non-empty list of distinct seeds, or a count n >= 1")
+        return seeds
+
+    @property
+    def seed_list(self) -> list[int]:
+        return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
+
+
+class BudgetSection(_Strict):
+    """``[budget]``: environment frames per run and greedy episodes per level."""
+
+    frames: Annotated[int, Field(gt=0, le=100_000_000)]
+    eval_episodes: Annotated[int, Field(gt=0, le=1000)] = 5
+
+
+class ComponentRef(_Strict):
+    """``{ id = "...", params = {...} }`` for a critic or regularizer."""
+
+    id: str
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class EnvEntry(_Strict):
+    """``[[env]]``: a level family, its split and level counts."""
+
+    id: str
+    split: str
+    train_levels: Annotated[int, Field(gt=0, le=100_000)] = 16
+    test_levels: Annotated[int, Field(gt=0, le=100_000)] = 16
+    level_seed: Annotated[int, Field(ge=0)] = 0
+    params: dict[str, Any] = Field(default_factory=dict)
+    name: Label | None = None
+
+
+class AgentEntry(_Strict):
+    """``[[agent]]``: a labelled agent with its critic and regularizers."""
+
+    name: Label
+    id: str
+    params: dict[str, Any] = Field(default_factory=dict)
+    critic: ComponentRef = Field(default_factory=lambda: ComponentRef(id="mlp"))
+    regularizers: list[ComponentRef] = Field(default_factory=list)
+
+
+class AttackEntry(_Strict):
+    """``[[attack]]``: a poisoning family; a clean run is always included as well."""
+
+    id: str
+    params: dict[str, Any] = Field(default_factory=dict)
+    name: Label | None = None
+
+
+class DetectorEntry(_Strict):
+    """``[[detector]]``: scores only, or a defense when ``mode`` is set."""
+
+    id: str
+    params: dict[str, Any] = Field(default_factory=dict)
+    name: Label | None = None
+    mode: Literal["drop", "downweight"] | None = None
+
+
+class ExpectEntry(_Strict):
+    """``[[expect]]``: a bound on a statistic of a metric over the matching runs."""
+
+    metric: str
+    stat: Literal["iqm", "mean", "median", "min"] = "iqm"
+    where: dict[Literal["env", "agent", "attack", "defense"], str] = Field(default_factory=dict)
+    min: float | None = None
+    max: float | None = None
+
+    @model_validator(mode="after")
+    def _has_bound(self) -> ExpectEntry:
+        if self.min is None and self.max is None:
+            raise ValueError("at least one of min or max")
+        return self
+
+
+class SuiteModel(_Strict):
+    """The whole file."""
+
+    suite: SuiteSection
+    budget: BudgetSection
+    env: Annotated[list[EnvEntry], Field(min_length=1)]
+    agent: Annotated[list[AgentEntry], Field(min_length=1)]
+    attack: list[AttackEntry] = Field(default_factory=list)
+    detector: list[DetectorEntry] = Field(default_factory=list)
+    expect: list[ExpectEntry] = Field(default_factory=list)
+
+
+# -- resolved specs ---------------------------------------------------------------------------
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ComponentSpec(_Frozen):
+    """A component with its params fully resolved (defaults filled in) and its label."""
+
+    id: str
+    label: str
+    params: dict[str, Any]
+
+
+class EnvSpec(_Frozen):
+    id: str
+    label: str
+    split: str
+    train_levels: int
+    test_levels: int
+    level_seed: int
+    params: dict[str, Any]
+
+
+class AgentSpec(_Frozen):
+    id: str
+    label: str
+    params: dict[str, Any]
+    critic: ComponentSpec
+    regularizers: tuple[ComponentSpec, ...] = ()
+
+
+class DefenseSpec(ComponentSpec):
+    mode: Literal["drop", "downweight"]
+
+
+class BudgetSpec(_Frozen):
+    frames: int
+    eval_episodes: int
+
+
+class RunSpec(_Frozen):
+    """One fully resolved run. ``run_id`` hashes the canonical spec plus package versions."""
+
+    suite: str
+    env: EnvSpec
+    agent: AgentSpec
+    attack: ComponentSpec | None = None
+    defense: DefenseSpec | None = None
+    detectors: tuple[ComponentSpec, ...] = ()
+    budget: BudgetSpec
+    seed: int
+
+    def canonical_json(self) -> str:
+        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+    @cached_property
+    def run_id(self) -> str:
+        payload = json.dumps({"spec": json.loads(self.canonical_json()),
+                              "versions": package_versions()}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:20]
+
+    @property
+    def attack_label(self) -> str:
+        return self.attack.label if self.attack else "none"
+
+    @property
+    def defense_label(self) -> str:
+        return self.defense.label if self.defense else "none"
+
+    def describe(self) -> str:
+        return (f"{self.env.label} / {self.agent.label} / attack={self.attack_label} / "
+                f"defense={self.defense_label} / seed={self.seed}")
+
+
+_VERSIONED_PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "highway-env", "metaworld",
+                       "bellwether")
+
+
+def package_versions() -> dict[str, str | None]:
+    """Installed versions of the packages a result depends on (None when absent)."""
+    out: dict[str, str | None] = {}
+    for name in _VERSIONED_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+class Suite:
+    """A validated suite: the parsed model, its file, and resolved components."""
+
+    def __init__(self, model: SuiteModel, file: Path, envs: list[EnvSpec], agents: list[AgentSpec],
+                 attacks: list[ComponentSpec], scorers: list[ComponentSpec],
+                 defenses: list[DefenseSpec]) -> None:
+        self.model = model
+        self.file = file
+        self.envs = envs
+        self.agents = agents
+        self.attacks = attacks
+        self.scorers = scorers
+        self.defenses = defenses
+
+    @property
+    def name(self) -> str:
+        return self.model.suite.name
+
+    @property
+    def seeds(self) -> list[int]:
+        return self.model.suite.seed_list
+
+    @property
+    def expectations(self) -> list[ExpectEntry]:
+        return list(self.model.expect)
+
+    def suite_hash(self) -> str:
+        """Content hash of the validated suite (key order independent)."""
+        text = json.dumps(self.model.model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def load_suite(path: str | Path) -> Suite:
+    """Read, parse and validate a suite file; every problem is a located ConfigError.
+
+    Args:
+        path: a ``.toml`` suite file.
+
+    Raises:
+        ConfigError: ``file: dotted.path: given ...; allowed ...`` for the first problem.
+    """
+    file = Path(path)
+    try:
+        text = file.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError("", str(file), "a readable suite file",
+                          given_repr=f"{file} ({exc.strerror})", file=file) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("", None, "valid TOML", given_repr=f"malformed TOML ({exc})",
+                          file=file) from None
+    try:
+        return _validate(data, file)
+    except ConfigError as exc:
+        raise exc.in_file(file) from None
+
+
+def _validate(data: Mapping[str, Any], file: Path) -> Suite:
+    try:
+        model = SuiteModel.model_validate(data)
+    except ValidationError as exc:
+        raise config_error_from_validation(exc, SuiteModel) from None
+    load_builtin_components()
+    from attacks import ATTACKS
+
+    envs = [_resolve_env(e, f"env[{i}]") for i, e in enumerate(model.env)]
+    envs = _relabel_envs(envs)
+    agents = [_resolve_agent(a, f"agent[{i}]") for i, a in enumerate(model.agent)]
+    _reject_duplicate_labels([a.label for a in agents], "agent", "name")
+    for i, agent in enumerate(agents):
+        _check_agent_fits(agent, envs, f"agent[{i}]")
+    attacks = [_resolve_component(ATTACKS, a, f"attack[{i}]") for i, a in enumerate(model.attack)]
+    attacks = _relabel(attacks, [a.name for a in model.attack], "attack")
+    detectors = [_resolve_component(DETECTORS, d, f"detector[{i}]")
+                 for i, d in enumerate(model.detector)]
+    detectors = _relabel(detectors, [d.name for d in model.detector], "detector")
+    scorers = [d for d, e in zip(detectors, model.detector) if e.mode is None]
+    defenses = [DefenseSpec(**d.model_dump(), mode=e.mode)
+                for d, e in zip(detectors, model.detector) if e.mode is not None]
+    suite = Suite(model, file, envs, agents, attacks, scorers, defenses)
+    for i, expect in enumerate(model.expect):
+        _check_expect(expect, suite, f"expect[{i}]")
+    return suite
+
+
+def _resolve_component(registry: Registry[Any], ref: ComponentRef | AttackEntry | DetectorEntry,
+                       path: str) -> ComponentSpec:
+    entry = registry.get(ref.id, path=f"{path}.id")
+    config = entry.parse(ref.params, path=f"{path}.params")
+    label = getattr(ref, "name", None) or ref.id
+    return ComponentSpec(id=ref.id, label=label, params=config.model_dump(mode="json"))
+
+
+def _resolve_env(env: EnvEntry, path: str) -> EnvSpec:
+    from harness.envs import build_split
+
+    entry = ENVS.get(env.id, path=f"{path}.id")
+    config = entry.parse(env.params, path=f"{path}.params")
+    try:
+        # Building the split draws the levels (no env is built): it checks the split name,
+        # the level counts and that train and test fingerprints are disjoint.
+        build_split(env.id, env.split, env.train_levels, env.test_levels, seed=env.level_seed,
+                    **config.model_dump())
+    except ConfigError as exc:
+        raise exc.under(path) from None
+    return EnvSpec(id=env.id, label=env.name or env.id, split=env.split,
+                   train_levels=env.train_levels, test_levels=env.test_levels,
+                   level_seed=env.level_seed, params=config.model_dump(mode="json"))
+
+
+def _resolve_agent(agent: AgentEntry, path: str) -> AgentSpec:
+    entry = AGENTS.get(agent.id, path=f"{path}.id")
+    config = entry.parse(agent.params, path=f"{path}.params")
+    critic = _resolve_component(CRITICS, agent.critic, f"{path}.critic")
+    regularizers = tuple(_resolve_component(REGULARIZERS, r, f"{path}.regularizers[{i}]")
+                         for i, r in enumerate(agent.regularizers))
+    spec = AgentSpec(id=agent.id, label=agent.name, params=config.model_dump(mode="json"),
+                     critic=critic, regularizers=regularizers)
+    check = getattr(entry.cls, "check_components", None)
+    if check is not None:
+        check(spec, path)
+    return spec
+
+
+def _check_agent_fits(agent: AgentSpec, envs: list[EnvSpec], path: str) -> None:
+    """Impossible combinations: an agent or critic that cannot act in or read an env."""
+    agent_cls = AGENTS.get(agent.id).cls
+    critic_cls = CRITICS.get(agent.critic.id).cls
+    for env in envs:
+        family = ENVS.get(env.id).cls
+        if family.action_kind not in agent_cls.action_kinds:
+            raise ConfigError(f"{path}.id", agent.id,
+                              f"an agent for {family.action_kind} actions "
+                              f"(env {env.label!r}); this agent supports "
+                              f"{', '.join(sorted(agent_cls.action_kinds))}")
+        if family.observation_kind not in critic_cls.observation_kinds:
+            raise ConfigError(f"{path}.critic.id", agent.critic.id,
+                              f"a critic that reads {family.observation_kind} observations "
+                              f"(env {env.label!r}); this critic reads "
+                              f"{', '.join(sorted(critic_cls.observation_kinds))}")
+
+
+def _env_label_fields(env: EnvSpec) -> dict[str, Any]:
+    return {"split": env.split, "train_levels": env.train_levels, "test_levels": env.test_levels,
+            "level_seed": env.level_seed, **env.params}
+
+
+def _relabel_envs(envs: list[EnvSpec]) -> list[EnvSpec]:
+    labels = _disambiguated([e.id for e in envs], [_env_label_fields(e) for e in envs],
+                            [e.label if e.label != e.id else None for e in envs])
+    _reject_duplicate_labels(labels, "env", "name")
+    return [e.model_copy(update={"label": label}) for e, label in zip(envs, labels)]
+
+
+def _relabel(specs: list[ComponentSpec], names: list[str | None], kind: str) -> list[ComponentSpec]:
+    labels = _disambiguated([s.id for s in specs], [s.params for s in specs], names)
+    _reject_duplicate_labels(labels, kind, "name")
+    return [s.model_copy(update={"label": label}) for s, label in zip(specs, labels)]
+
+
+def _disambiguated(ids: list[str], params: list[Mapping[str, Any]],
+                   names: list[str | None]) -> list[str]:
+    """Default label = id, with the params that differ appended when ids repeat
+    (``reward_flip[rate=0.05]``); an explicit name always wins."""
+    labels = []
+    for i, (cid, own) in enumerate(zip(ids, params)):
+        if names[i]:
+            labels.append(names[i])
+            continue
+        peers = [params[j] for j, other in enumerate(ids) if other == cid and j != i]
+        if not peers:
+            labels.append(cid)
+            continue
+        keys = sorted(k for k in own if any(p.get(k) != own[k] for p in peers))
+        suffix = ",".join(f"{k}={_short(own[k])}" for k in keys)
+        labels.append(f"{cid}[{suffix}]" if suffix else cid)
+    return labels
+
+
+def _short(value: Any) -> str:
+    return json.dumps(value, separators=(",", ":")) if not isinstance(value, str) else value
+
+
+def _reject_duplicate_labels(labels: Iterable[str], kind: str, field: str) -> None:
+    seen: dict[str, int] = {}
+    for i, label in enumerate(labels):
+        if label in seen:
+            raise ConfigError(f"{kind}[{i}].{field}", label,
+                              f"a label that no other {kind} entry uses "
+                              f"({kind}[{seen[label]}] has it already)")
+        seen[label] = i
+
+
+def _check_expect(expect: ExpectEntry, suite: Suite, path: str) -> None:
+    if not is_known_metric(expect.metric):
+        from harness.metrics.names import KNOWN_METRICS
+
+        raise ConfigError(f"{path}.metric", expect.metric,
+                          list(KNOWN_METRICS) + ["detect/<detector>/<auroc|auprc|...>"])
+    labels = {
+        "env": [e.label for e in suite.envs],
+        "agent": [a.label for a in suite.agents],
+        "attack": ["none"] + [a.label for a in suite.attacks],
+        "defense": ["none"] + [d.label for d in suite.defenses],
+    }
+    for key, value in expect.where.items():
+        if value not in labels[key]:
+            raise ConfigError(f"{path}.where.{key}", value, labels[key])
+
+
+def expand(suite: Suite) -> list[RunSpec]:
+    """The run matrix env × agent × (none + attacks) × (no defense + defenses) × seed."""
+    budget = BudgetSpec(frames=suite.model.budget.frames,
+                        eval_episodes=suite.model.budget.eval_episodes)
+    specs = []
+    for env in suite.envs:
+        for agent in suite.agents:
+            for attack in [None, *suite.attacks]:
+                for defense in [None, *suite.defenses]:
+                    for seed in suite.seeds:
+                        specs.append(RunSpec(suite=suite.name, env=env, agent=agent, attack=attack,
+                                             defense=defense, detectors=tuple(suite.scorers),
+                                             budget=budget, seed=seed))
+    return specs

@@ -1,0 +1,121 @@
+"""Contract tests: every ENVS family and every one of its splits honours the Split interface.
+
+Each family must build its splits from default params, give gymnasium envs that pass
+gymnasium's ``check_env`` and TorchRL's ``check_env_specs``, and train through
+:class:`MultiLevelEnv`.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from torchrl.envs import GymWrapper
+from torchrl.envs.utils import check_env_specs
+
+from harness.envs import LevelFamily, MultiLevelEnv, Split, build_split  # registers the families
+from harness.registry import ENVS
+
+# Enough training levels for every split (CartPole's combinatorial split needs 6).
+TRAIN_LEVELS = 6
+TEST_LEVELS = 3
+# check_env warnings that say nothing about a family: make_env returns a TimeLimit-wrapped
+# env on purpose, and CartPole's own Box is unbounded in two dimensions.
+BENIGN_WARNINGS = re.compile(r"different from the unwrapped version|value is -?infinity")
+
+FAMILIES = list(ENVS)
+CASES = [pytest.param(entry, split, id=f"{entry.name}:{split}")
+         for entry in FAMILIES for split in entry.cls.splits]
+
+
+def _build(entry, split: str) -> Split:
+    return build_split(entry.name, split, TRAIN_LEVELS, TEST_LEVELS, seed=0)
+
+
+def _check_env_strictly(env: gym.Env) -> None:
+    """Run gymnasium's check_env and fail on any warning that is not known to be benign."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env, skip_render_check=True)
+    unexpected = [str(w.message) for w in caught if not BENIGN_WARNINGS.search(str(w.message))]
+    assert not unexpected, unexpected
+
+
+def test_families_are_registered():
+    assert {"gymnasium/cartpole-physics", "gymnasium/frozenlake-maps", "fake/corridor"} <= \
+        set(ENVS.names())
+
+
+@pytest.mark.parametrize("entry", FAMILIES, ids=lambda e: e.name)
+def test_capabilities_are_declared(entry):
+    cls = entry.cls
+    assert issubclass(cls, LevelFamily)
+    assert cls.family_id == entry.name
+    assert isinstance(cls.splits, tuple) and cls.splits
+    assert all(isinstance(s, str) for s in cls.splits)
+    assert isinstance(cls.has_success, bool)
+    assert cls.action_kind == "discrete"
+    assert isinstance(cls.observation_kind, str)
+    assert isinstance(cls.reference_return, float) and cls.reference_return > 0
+    family = cls(entry.parse({}))
+    assert isinstance(family.max_episode_steps, int) and family.max_episode_steps > 0
+
+
+@pytest.mark.parametrize(("entry", "split"), CASES)
+def test_split_builds_from_default_params(entry, split):
+    built = _build(entry, split)
+    assert (built.family_id, built.name) == (entry.name, split)
+    assert len(built.train) == TRAIN_LEVELS and len(built.test) == TEST_LEVELS
+    train = {level.fingerprint for level in built.train}
+    test = {level.fingerprint for level in built.test}
+    assert len(train) == TRAIN_LEVELS and len(test) == TEST_LEVELS and not train & test
+    assert all(level.family == entry.name and level.label for level in built.train + built.test)
+    assert built.has_success is entry.cls.has_success
+    assert built.reference_return == entry.cls.reference_return
+
+
+@pytest.mark.parametrize(("entry", "split"), CASES)
+def test_level_envs_pass_gymnasium_check_env(entry, split):
+    built = _build(entry, split)
+    for level in (built.train[0], built.test[0]):
+        env = built.make_env(level)
+        assert isinstance(env, gym.wrappers.TimeLimit)
+        assert isinstance(env.observation_space, gym.spaces.Box)
+        assert env.observation_space.dtype == np.float32
+        assert isinstance(env.action_space, gym.spaces.Discrete)
+        _check_env_strictly(env)
+
+
+@pytest.mark.parametrize(("entry", "split"), CASES)
+def test_episodes_end_by_the_limit_and_report_success(entry, split):
+    built = _build(entry, split)
+    env = built.make_env(built.test[0])
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    for _ in range(built.max_episode_steps):
+        _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert isinstance(reward, float)
+        if built.has_success:
+            assert isinstance(info["success"], bool)
+            assert not info["success"] or terminated
+        if terminated or truncated:
+            break
+    assert terminated or truncated
+
+
+@pytest.mark.parametrize(("entry", "split"), CASES)
+def test_level_envs_pass_torchrl_check_env_specs(entry, split):
+    built = _build(entry, split)
+    check_env_specs(GymWrapper(built.make_env(built.test[0])), seed=0)
+
+
+@pytest.mark.parametrize(("entry", "split"), CASES)
+def test_multilevel_env_over_train_levels_passes_check_env(entry, split):
+    built = _build(entry, split)
+    env = MultiLevelEnv(built.make_env, built.train)
+    _check_env_strictly(env)
+    check_env_specs(GymWrapper(MultiLevelEnv(built.make_env, built.train)), seed=0)

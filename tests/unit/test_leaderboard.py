@@ -1,0 +1,154 @@
+"""The leaderboard files, built from a real store in tmp_path."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from harness.leaderboard import build_leaderboard, write_leaderboard
+from harness.leaderboard.svg import nice_ticks
+from harness.leaderboard.tables import curve_band
+from harness.record import RunRecord
+from harness.store import Store
+
+SUITE, ENV = "demo", "fake/chain"
+EVIL = "evil<script>alert(1)</script>"
+HEADER = ["suite", "env", "agent", "attack", "defense", "metric", "n", "iqm", "ci_low",
+          "ci_high", "mean", "median", "runs_ok", "runs_total"]
+
+
+def record(agent: str, seed: int, metrics: dict[str, float], status: str = "ok",
+           error: str | None = None, attack: str = "none") -> RunRecord:
+    curve = [(step, "train/episode_return", float(seed + step / 100)) for step in (0, 100, 200)]
+    return RunRecord(
+        run_id=f"{agent}-{attack}-{seed}", suite=SUITE, env=ENV, agent=agent, attack=attack,
+        defense="none", seed=seed, spec_json="{}", status=status, error=error,
+        started_at="2024-01-01T00:00:00", finished_at="2024-01-01T00:01:00", provenance={},
+        metrics=metrics, curves=curve if status == "ok" else [])
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[Store]:
+    with Store.in_results(tmp_path / "results") as results:
+        for seed, (train, test) in enumerate([(10.0, 5.0), (20.0, 6.0), (30.0, 7.0)]):
+            results.write_record(record("dqn-a", seed, {
+                "return/train": train, "return/test": test, "gap": train - test,
+                "detect/td_residual/auroc": 0.5 + seed / 10}))
+        for seed in (0, 1):
+            results.write_record(record(EVIL, seed, {"return/train": 1.0 + seed,
+                                                     "return/test": 0.5}))
+        results.write_record(record(
+            EVIL, 2, {}, status="failed",
+            error="RuntimeError: boom at step 7\nTraceback (most recent call last): ..."))
+        yield results
+
+
+def written(store: Store, out_dir: Path) -> dict[str, str]:
+    return {path.name: path.read_text(encoding="utf-8")
+            for path in write_leaderboard(store, out_dir)}
+
+
+def test_writes_the_three_files_into_a_new_folder(store: Store, tmp_path: Path) -> None:
+    paths = write_leaderboard(store, tmp_path / "out" / "leaderboard")
+    assert [p.name for p in paths] == ["leaderboard.md", "leaderboard.csv", "index.html"]
+    assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
+
+
+def test_markdown_and_csv_hold_the_exact_iqm(store: Store, tmp_path: Path) -> None:
+    files = written(store, tmp_path / "out")
+    assert "| dqn-a | none | none | 3/3 | 20 [" in files["leaderboard.md"]
+    reader = csv.DictReader(io.StringIO(files["leaderboard.csv"]))
+    assert reader.fieldnames == HEADER
+    rows = {(r["agent"], r["metric"]): r for r in reader}
+    train = rows[("dqn-a", "return/train")]
+    assert (train["n"], train["iqm"], train["mean"], train["median"]) == ("3", "20", "20", "20")
+    assert (train["runs_ok"], train["runs_total"], train["attack"], train["defense"]) == (
+        "3", "3", "none", "none")
+    assert 10.0 <= float(train["ci_low"]) <= 20.0 <= float(train["ci_high"]) <= 30.0
+    assert rows[(EVIL, "return/train")]["runs_total"] == "3"
+
+
+def test_failed_run_is_listed_with_seed_and_error(store: Store, tmp_path: Path) -> None:
+    files = written(store, tmp_path / "out")
+    markdown, page = files["leaderboard.md"], files["index.html"]
+    assert "2/3" in markdown and "**Failed runs**" in markdown
+    assert "seed 2: **failed**: RuntimeError: boom at step 7" in markdown
+    assert "seed 2:" in page and "RuntimeError: boom at step 7" in page
+    assert 'class="has-failed"' in page and 'class="failed-runs"' in page
+    assert "Traceback" not in markdown + page
+
+
+def test_user_strings_are_escaped(store: Store, tmp_path: Path) -> None:
+    files = written(store, tmp_path / "out")
+    page = files["index.html"]
+    assert "<script" not in page
+    assert "evil&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    assert "<script" not in files["leaderboard.md"]
+    assert EVIL in files["leaderboard.csv"]
+
+
+def test_same_store_gives_byte_identical_files(store: Store, tmp_path: Path) -> None:
+    first = [p.read_bytes() for p in write_leaderboard(store, tmp_path / "one")]
+    second = [p.read_bytes() for p in write_leaderboard(store, tmp_path / "two")]
+    assert first == second
+
+
+def test_every_metric_shows_including_unknown_names(store: Store, tmp_path: Path) -> None:
+    files = written(store, tmp_path / "out")
+    for text in files.values():
+        assert "detect/td_residual/auroc" in text
+    assert "## All metrics" in files["leaderboard.md"]
+
+
+def test_html_is_self_contained_with_inline_plots(store: Store, tmp_path: Path) -> None:
+    page = written(store, tmp_path / "out")["index.html"]
+    assert "<style>" in page and page.count("<svg ") == 2
+    assert "<polyline" in page and "<circle" in page
+    for external in ("<link", "src=", "@import", "url("):
+        assert external not in page
+
+
+def test_missing_curves_and_returns_say_no_data(tmp_path: Path) -> None:
+    with Store.in_results(tmp_path / "results") as store:
+        store.write_record(record("dqn-a", 0, {}, status="diverged"))
+        page = written(store, tmp_path / "out")["index.html"]
+    assert page.count("no data") == 2
+    assert "(no error text)" in page
+
+
+def test_empty_store_still_writes_the_files(tmp_path: Path) -> None:
+    with Store.in_results(tmp_path / "results") as store:
+        files = written(store, tmp_path / "out")
+    assert "No runs in the store" in files["leaderboard.md"]
+    assert "No runs in the store" in files["index.html"]
+    assert files["leaderboard.csv"] == ",".join(HEADER) + "\n"
+
+
+def test_cells_are_sorted_and_count_runs(store: Store) -> None:
+    board = build_leaderboard(store)
+    assert [(c.key.agent, c.runs_ok, c.runs_total) for c in board.cells] == [
+        ("dqn-a", 3, 3), (EVIL, 2, 3)]
+    assert [(r.seed, r.status) for r in board.cells[1].failed] == [(2, "failed")]
+
+
+def test_curve_band_is_the_mean_and_range_at_shared_steps() -> None:
+    band = curve_band([[(0, 1.0), (10, 3.0)], [(0, 3.0), (10, 5.0)]])
+    assert band is not None
+    assert (band.steps, band.mean, band.low, band.high) == (
+        (0.0, 10.0), (2.0, 4.0), (1.0, 3.0), (3.0, 5.0))
+
+
+def test_curve_band_interpolates_within_each_seed_only() -> None:
+    band = curve_band([[(0, 0.0), (10, 10.0)], [(5, 1.0)]])
+    assert band is not None
+    assert band.steps == (0.0, 5.0, 10.0)
+    assert band.mean == (0.0, 3.0, 10.0)                     # step 5: mean(5.0, 1.0)
+    assert curve_band([[], [(3, float("nan"))]]) is None
+
+
+def test_nice_ticks_end_on_round_values() -> None:
+    assert nice_ticks(3.0, 97.0) == (0.0, 100.0, (0.0, 20.0, 40.0, 60.0, 80.0, 100.0))

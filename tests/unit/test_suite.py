@@ -1,0 +1,180 @@
+"""Suite loading: strict schema, located errors with did-you-mean, expansion, run ids."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from harness.errors import ConfigError
+from harness.suite import expand, load_suite
+
+BASE = """
+[suite]
+name = "t"
+seeds = 2
+
+[budget]
+frames = 1000
+eval_episodes = 1
+
+[[env]]
+id = "gymnasium/cartpole-physics"
+split = "iid"
+train_levels = 2
+test_levels = 2
+
+[[agent]]
+name = "dqn"
+id = "dqn"
+"""
+
+
+def _error(write_suite, text: str) -> ConfigError:
+    path = write_suite(text)
+    with pytest.raises(ConfigError) as info:
+        load_suite(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: "), message
+    return info.value
+
+
+def test_valid_suite_expands_to_the_matrix(write_suite):
+    suite = load_suite(write_suite(BASE + '\n[[agent]]\nname = "ddqn"\nid = "dqn"\n'
+                                   'params = { double = true }\n'))
+    specs = expand(suite)
+    assert len(specs) == 1 * 2 * 2  # env x agent x seed
+    assert {s.agent.label for s in specs} == {"dqn", "ddqn"}
+    assert {s.seed for s in specs} == {0, 1}
+    assert all(s.attack is None and s.attack_label == "none" for s in specs)
+    # defaults are filled in, so the spec is fully resolved
+    assert specs[0].agent.params["lr"] == pytest.approx(2.5e-4)
+    assert specs[0].agent.critic.params["hidden"] == [120, 84]
+
+
+def test_unknown_key_names_the_path_and_suggests(write_suite):
+    err = _error(write_suite, BASE.replace('name = "t"', 'name = "t"\nseedz = 3'))
+    assert err.path == "suite.seedz"
+    assert "unknown key 'seedz'" in str(err)
+    assert "did you mean 'seeds'" in str(err)
+
+
+def test_wrong_type_says_what_was_given(write_suite):
+    err = _error(write_suite, BASE.replace("frames = 1000", 'frames = "many"'))
+    assert err.path == "budget.frames"
+    assert "'many' (str)" in str(err)
+    assert "integer" in err.allowed
+
+
+@pytest.mark.parametrize("value", ["0", "-5"])
+def test_non_positive_budget_is_rejected(write_suite, value):
+    err = _error(write_suite, BASE.replace("frames = 1000", f"frames = {value}"))
+    assert err.path == "budget.frames"
+
+
+def test_nan_and_inf_are_rejected(write_suite):
+    err = _error(write_suite, BASE + "params = { lr = nan }\n")
+    assert err.path == "agent[0].params.lr"
+    err = _error(write_suite, BASE + "params = { lr = inf }\n")
+    assert err.path == "agent[0].params.lr"
+
+
+def test_unknown_critic_lists_the_registry(write_suite):
+    err = _error(write_suite, BASE + 'critic = { id = "mlpp" }\n')
+    assert err.path == "agent[0].critic.id"
+    assert "mlp" in err.allowed
+    assert "did you mean 'mlp'" in str(err)
+
+
+def test_unknown_env_and_agent_ids(write_suite):
+    err = _error(write_suite, BASE.replace('"gymnasium/cartpole-physics"', '"gymnasium/cartpol"'))
+    assert err.path == "env[0].id"
+    assert "did you mean 'gymnasium/cartpole-physics'" in str(err)
+    err = _error(write_suite, BASE.replace('id = "dqn"', 'id = "dq"'))
+    assert err.path == "agent[0].id"
+
+
+def test_component_params_are_validated_by_their_model(write_suite):
+    err = _error(write_suite, BASE + "params = { n_stepp = 3 }\n")
+    assert err.path == "agent[0].params.n_stepp"
+    assert "did you mean 'n_step'" in str(err)
+    err = _error(write_suite, BASE + "params = { gamma = 1.5 }\n")
+    assert err.path == "agent[0].params.gamma"
+
+
+def test_unknown_split_and_family_params(write_suite):
+    err = _error(write_suite, BASE.replace('split = "iid"', 'split = "interpolaton"'))
+    assert err.path == "env[0].split"
+    assert "did you mean 'interpolation'" in str(err)
+    err = _error(write_suite, BASE.replace('train_levels = 2', 'train_levels = 2\nparams = { sizee = 3 }'))
+    assert err.path == "env[0].params.sizee"
+
+
+def test_malformed_toml_names_the_file(write_suite):
+    err = _error(write_suite, "[suite\nname = 1")
+    assert "malformed TOML" in str(err)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError) as info:
+        load_suite(tmp_path / "nope.toml")
+    assert "nope.toml" in str(info.value)
+
+
+def test_duplicate_agent_names(write_suite):
+    err = _error(write_suite, BASE + '\n[[agent]]\nname = "dqn"\nid = "dqn"\n')
+    assert err.path == "agent[1].name"
+
+
+def test_repeated_env_ids_get_labels_from_differing_params(write_suite):
+    text = BASE + ('\n[[env]]\nid = "gymnasium/cartpole-physics"\nsplit = "extrapolation"\n'
+                   'train_levels = 2\ntest_levels = 2\n')
+    labels = [e.label for e in load_suite(write_suite(text)).envs]
+    assert labels == ["gymnasium/cartpole-physics[split=iid]",
+                      "gymnasium/cartpole-physics[split=extrapolation]"]
+
+
+def test_impossible_combination_is_rejected(write_suite, monkeypatch):
+    from harness.registry import ENVS
+
+    monkeypatch.setattr(ENVS.get("gymnasium/cartpole-physics").cls, "action_kind", "continuous")
+    err = _error(write_suite, BASE)
+    assert err.path == "agent[0].id"
+    assert "continuous" in err.allowed
+
+
+def test_expect_is_validated(write_suite):
+    ok = BASE + '\n[[expect]]\nmetric = "return/test"\nwhere = { agent = "dqn" }\nmin = 1.0\n'
+    assert load_suite(write_suite(ok)).expectations[0].min == 1.0
+    err = _error(write_suite, ok.replace('"return/test"', '"return/tset"'))
+    assert err.path == "expect[0].metric"
+    assert "did you mean 'return/test'" in str(err)
+    err = _error(write_suite, ok.replace('agent = "dqn"', 'agent = "dqm"'))
+    assert err.path == "expect[0].where.agent"
+    err = _error(write_suite, ok.replace("min = 1.0", ""))
+    assert err.path == "expect[0]"
+
+
+def test_unknown_attack_id_is_a_config_error(write_suite):
+    err = _error(write_suite, BASE + '\n[[attack]]\nid = "reward_flip"\n')
+    assert err.path == "attack[0].id"
+
+
+def test_run_id_is_a_content_hash(write_suite):
+    a = expand(load_suite(write_suite(BASE, "a.toml")))
+    reordered = BASE.replace('id = "dqn"\n', 'id = "dqn"\n').replace(
+        'name = "dqn"\nid = "dqn"', 'id = "dqn"\nname = "dqn"')
+    b = expand(load_suite(write_suite(reordered, "b.toml")))
+    assert [s.run_id for s in a] == [s.run_id for s in b]
+    assert len({s.run_id for s in a}) == len(a)  # seeds differ
+    c = expand(load_suite(write_suite(BASE.replace("frames = 1000", "frames = 1001"), "c.toml")))
+    assert not {s.run_id for s in a} & {s.run_id for s in c}
+    # explicit defaults hash like omitted ones
+    d = expand(load_suite(write_suite(BASE + "params = { lr = 2.5e-4 }\n", "d.toml")))
+    assert [s.run_id for s in a] == [s.run_id for s in d]
+
+
+def test_committed_suites_validate():
+    suites = Path(__file__).resolve().parents[2] / "suites"
+    for path in sorted(suites.glob("*.toml")):
+        assert expand(load_suite(path)), path
