@@ -59,8 +59,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    out = Console(highlight=False)
-    err = Console(stderr=True, highlight=False)
+    from harness.runner.executors import quiet_torchrl
+
+    quiet_torchrl(args.verbose)
+    out = Console(highlight=False, soft_wrap=True)
+    err = Console(stderr=True, highlight=False, soft_wrap=True)
     handler = {"run": _cmd_run, "validate": _cmd_validate, "leaderboard": _cmd_leaderboard,
                "list": _cmd_list}[args.command]
     return handler(args, out, err)

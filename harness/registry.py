@@ -24,9 +24,10 @@ T = TypeVar("T")
 
 
 class ComponentConfig(BaseModel):
-    """Base of every component config: strict, frozen, unknown keys rejected."""
+    """Base of every component config: strict types (no "1" for 1), frozen, unknown keys and
+    NaN/inf rejected."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,12 @@ Reinforcement Learning", arXiv:1810.12282) and the outer ranges to their E range
 from __future__ import annotations
 
 from itertools import combinations
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
-from pydantic import ValidationInfo, field_validator
+from pydantic import BeforeValidator, ValidationInfo, field_validator
 
 from harness.envs.base import Level, LevelFamily, make_level
 from harness.errors import ConfigError
@@ -37,6 +37,11 @@ _TEST_PATTERNS: tuple[frozenset[int], ...] = tuple(
 )
 
 
+# TOML has arrays, not tuples: accept a list for a (low, high) pair, then validate strictly.
+Range = Annotated[tuple[float, float],
+                  BeforeValidator(lambda v: tuple(v) if isinstance(v, list) else v)]
+
+
 class CartPolePhysicsConfig(ComponentConfig):
     """Per-factor ranges as ``(low, high)``.
 
@@ -44,16 +49,16 @@ class CartPolePhysicsConfig(ComponentConfig):
     is ``[outer_low, low) ∪ (high, outer_high]``.
     """
 
-    length: tuple[float, float] = (0.25, 0.75)
-    masspole: tuple[float, float] = (0.05, 0.5)
-    masscart: tuple[float, float] = (0.5, 1.5)
-    gravity: tuple[float, float] = (8.8, 10.8)
-    force_mag: tuple[float, float] = (5.0, 15.0)
-    length_outer: tuple[float, float] = (0.05, 1.0)
-    masspole_outer: tuple[float, float] = (0.01, 1.0)
-    masscart_outer: tuple[float, float] = (0.25, 2.0)
-    gravity_outer: tuple[float, float] = (7.0, 12.8)
-    force_mag_outer: tuple[float, float] = (1.0, 20.0)
+    length: Range = (0.25, 0.75)
+    masspole: Range = (0.05, 0.5)
+    masscart: Range = (0.5, 1.5)
+    gravity: Range = (8.8, 10.8)
+    force_mag: Range = (5.0, 15.0)
+    length_outer: Range = (0.05, 1.0)
+    masspole_outer: Range = (0.01, 1.0)
+    masscart_outer: Range = (0.25, 2.0)
+    gravity_outer: Range = (7.0, 12.8)
+    force_mag_outer: Range = (1.0, 20.0)
 
     @field_validator(*FACTORS)
     @classmethod

@@ -136,7 +136,13 @@ def _run_pool(todo: list[RunSpec], store: Store, workers: int, outcome: SuiteOut
             _drain(progress_queue, display)
 
 
+def quiet_torchrl(verbose: bool = False) -> None:
+    """torchrl logs every buffer it creates at INFO with its own handler; keep runs quiet."""
+    logging.getLogger("torchrl").setLevel(logging.INFO if verbose else logging.WARNING)
+
+
 def _worker(spec: RunSpec, progress_queue: queue.Queue[tuple[str, int]]) -> RunRecord:
+    quiet_torchrl(logging.getLogger().isEnabledFor(logging.INFO))
     return run_one(spec, progress=lambda frames: progress_queue.put((spec.run_id, frames)))
 
 
