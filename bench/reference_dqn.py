@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import random
 import time
 from dataclasses import asdict, dataclass
 from typing import Literal
@@ -136,7 +135,8 @@ def run_reference_dqn(frames: int, adam: AdamKind = "default", seed: int = 0) ->
         frames: the frame budget (also sets the ε schedule's length, as in the harness).
         adam: ``default`` is ``torch.optim.Adam`` as CleanRL builds it; ``fused`` passes
             ``fused=True``, as the harness's DQNAgent does.
-        seed: seeds python, numpy, torch and the env.
+        seed: seeds the network initialisation (torch), the loop's numpy generator (ε-greedy
+            draws, replay sampling) and the env.
 
     Returns:
         The loop's throughput and a sanity return.
@@ -148,8 +148,6 @@ def run_reference_dqn(frames: int, adam: AdamKind = "default", seed: int = 0) ->
     hidden = MLPCriticConfig().hidden
     # The harness runs torch on one thread (run_one's _seed_everything); so does this loop.
     torch.set_num_threads(1)
-    random.seed(seed)
-    np.random.seed(seed)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 

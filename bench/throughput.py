@@ -32,7 +32,7 @@ import torch
 
 # Run as a script, this file's folder is on sys.path, which is how the sibling module imports
 # (bench/ is a folder of scripts, not a package).
-from reference_dqn import run_reference_dqn
+from reference_dqn import AdamKind, run_reference_dqn
 
 from harness.runner import run_one
 from harness.suite import RunSpec, expand, load_suite, package_versions
@@ -94,7 +94,7 @@ def run_harness(spec: RunSpec, repeat: int) -> Sample:
                   m["return/train"])
 
 
-def run_reference(frames: int, adam: str, repeat: int) -> Sample:
+def run_reference(frames: int, adam: AdamKind, repeat: int) -> Sample:
     """One reference run with the given Adam implementation."""
     start = time.perf_counter()
     result = run_reference_dqn(frames, adam=adam, seed=SEED)
