@@ -60,12 +60,16 @@ class Store:
             self._con = sqlite3.connect(self.path, isolation_level=None)
         except (OSError, sqlite3.Error) as exc:
             raise StoreError(f"{self.path}: cannot open the results store ({exc})") from None
-        self._con.execute("pragma foreign_keys = on")
         try:
+            self._con.execute("pragma foreign_keys = on")
             self._con.execute("pragma journal_mode = wal")
             self._init_schema()
         except sqlite3.Error as exc:
+            self._con.close()
             raise StoreError(f"{self.path}: cannot write the results store ({exc})") from None
+        except StoreError:
+            self._con.close()
+            raise
 
     @classmethod
     def in_results(cls, results_dir: str | Path, *, create: bool = True) -> Store:

@@ -117,7 +117,12 @@ class DQNAgent:
         self.target_updater = (HardUpdate(self.loss, value_network_update_interval=interval)
                                if config.tau == 1.0 else SoftUpdate(self.loss, tau=config.tau))
         self.buffer = self._build_buffer()
-        self._multi_step = (MultiStepTransform(n_steps=config.n_step, gamma=config.gamma)
+        # done_keys=[]: the transform then gathers the end flags of the window's last step
+        # along with its next observation; by default it keeps the first step's flags, and a
+        # window that ends in a terminal state would bootstrap from it. The reward sum is
+        # still cut at ("next", "done").
+        self._multi_step = (MultiStepTransform(n_steps=config.n_step, gamma=config.gamma,
+                                               done_keys=[])
                             if config.n_step > 1 else None)
         self.updates_done = 0
 

@@ -1,0 +1,311 @@
+"""The ``bellwether`` command: exit codes, located config errors, the store and leaderboard files.
+
+Most tests call ``harness.cli.main`` in-process (so monkeypatches apply, with the serial
+executor); two go through a real subprocess of the console script.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from harness.agents import DQNAgent
+from harness.cli import main
+from harness.store import STORE_FILENAME
+
+ROOT = Path(__file__).resolve().parents[2]
+LEADERBOARD_FILES = ("leaderboard.md", "leaderboard.csv", "index.html")
+
+
+@pytest.fixture(autouse=True)
+def _plain_console(monkeypatch: pytest.MonkeyPatch) -> None:
+    # As in CI: no terminal width from the environment, so nothing may depend on one.
+    monkeypatch.delenv("COLUMNS", raising=False)
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *argv: str | Path) -> tuple[int, str, str]:
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def store_rows(results: Path) -> list[tuple[str, str, str]]:
+    con = sqlite3.connect(results / STORE_FILENAME)
+    try:
+        return con.execute(
+            "select run_id, status, finished_at from runs order by run_id").fetchall()
+    finally:
+        con.close()
+
+
+def one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+# -- validate ---------------------------------------------------------------------------------
+
+
+def test_validate_ok_prints_the_run_count(tiny_suite: Path, capsys) -> None:  # noqa: ANN001
+    code, out, err = run_cli(capsys, "validate", tiny_suite)
+    assert code == 0, err
+    assert "2 runs" in out
+    assert str(tiny_suite) in one_line(out)
+    assert "'tiny'" in out
+
+
+BAD_INPUTS = [
+    pytest.param('batch_size = 16', 'batch_sizee = 16', "agent[0].params.batch_sizee",
+                 "unknown key 'batch_sizee'", id="unknown-key"),
+    pytest.param("frames = 400", 'frames = "many"', "budget.frames", "'many' (str)",
+                 id="wrong-type"),
+    pytest.param('hidden = [16] }', 'hidden = [16] }\ncritic = { id = "mlpp" }', None, None,
+                 id="duplicate-key-is-malformed"),
+    pytest.param('critic = { id = "mlp", params = { hidden = [16] } }', 'critic = { id = "mlpp" }',
+                 "agent[0].critic.id", "did you mean 'mlp'", id="unknown-critic"),
+    pytest.param('[[env]]', '[[env]\n', None, "malformed TOML", id="malformed-toml"),
+    pytest.param("batch_size = 16", "batch_size = 16, lr = nan", "agent[0].params.lr", "nan",
+                 id="nan-param"),
+    pytest.param('seeds = [0, 1]', 'seeds = [0, 0]', "suite.seeds", None, id="repeated-seed"),
+    pytest.param('split = "iid"', 'split = "idd"', "env[0].split", "did you mean 'iid'",
+                 id="unknown-split"),
+]
+
+
+def _bad_suite(tiny_suite: Path, old: str, new: str) -> Path:
+    text = tiny_suite.read_text()
+    assert old in text
+    bad = tiny_suite.with_name("bad.toml")
+    bad.write_text(text.replace(old, new, 1))
+    return bad
+
+
+@pytest.mark.parametrize("old, new, path, detail", BAD_INPUTS)
+@pytest.mark.parametrize("command", ["validate", "run"])
+def test_bad_input_exits_2_naming_file_and_path_and_writes_nothing(
+        command: str, old: str, new: str, path: str | None, detail: str | None,
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    bad = _bad_suite(tiny_suite, old, new)
+    results = tmp_path / "results"
+    extra = ["--results", results, "--executor", "serial"] if command == "run" else []
+    code, out, err = run_cli(capsys, command, bad, *extra)
+    assert code == 2
+    message = one_line(err)
+    assert message.startswith(f"error: {bad}: "), err
+    if path is not None:
+        assert f": {path}: given " in message
+    if detail is not None:
+        assert detail in message
+    assert "allowed" in message
+    assert not (results / STORE_FILENAME).exists()
+    assert not results.exists()
+
+
+def test_a_missing_suite_file_exits_2(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    code, _, err = run_cli(capsys, "run", tmp_path / "nope.toml", "--results", tmp_path / "r")
+    assert code == 2
+    assert "nope.toml" in err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("workers", ["0", "-3"])
+def test_workers_below_one_exits_2(workers: str, tiny_suite: Path, tmp_path: Path,
+                                   capsys) -> None:  # noqa: ANN001
+    code, _, err = run_cli(capsys, "run", tiny_suite, "--results", tmp_path / "r",
+                           "--workers", workers)
+    assert code == 2
+    assert "--workers" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_results_that_is_a_file_exits_2(tiny_suite: Path, tmp_path: Path,
+                                        capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    results.write_text("not a folder")
+    code, _, err = run_cli(capsys, "run", tiny_suite, "--results", results, "--executor",
+                           "serial")
+    assert code == 2
+    assert "--results" in err
+    assert results.read_text() == "not a folder"
+
+
+def test_a_store_from_a_newer_bellwether_exits_2(tiny_suite: Path, tmp_path: Path,
+                                                 capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    results.mkdir()
+    con = sqlite3.connect(results / STORE_FILENAME)
+    con.execute("create table meta (key text primary key, value text not null)")
+    con.execute("insert into meta values ('schema_version', '999')")
+    con.commit()
+    con.close()
+    for argv in (["run", tiny_suite, "--results", results, "--executor", "serial"],
+                 ["leaderboard", "--results", results]):
+        code, _, err = run_cli(capsys, *argv)
+        assert code == 2, argv
+        assert "999" in err
+    assert not (results / "leaderboard").exists()
+
+
+def test_usage_errors_exit_2(capsys) -> None:  # noqa: ANN001
+    assert run_cli(capsys, "frobnicate")[0] == 2
+    assert run_cli(capsys)[0] == 2
+    assert run_cli(capsys, "run", "x.toml", "--executor", "threads")[0] == 2
+
+
+# -- run and leaderboard ----------------------------------------------------------------------
+
+
+def test_run_writes_the_store_and_the_leaderboard_and_skips_on_rerun(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    code, out, err = run_cli(capsys, "run", tiny_suite, "--results", results,
+                             "--executor", "serial", "--quiet")
+    assert code == 0, err
+    rows = store_rows(results)
+    assert [status for _, status, _ in rows] == ["ok", "ok"]
+    assert "2 ok" in out
+    for name in LEADERBOARD_FILES:
+        assert (results / "leaderboard" / name).is_file(), name
+    assert "dqn" in (results / "leaderboard" / "leaderboard.md").read_text()
+
+    code, out, err = run_cli(capsys, "run", tiny_suite, "--results", results,
+                             "--executor", "serial", "--quiet")
+    assert code == 0, err
+    assert store_rows(results) == rows  # same runs, same finished_at: nothing re-ran
+    assert "2 skipped" in out
+
+
+def test_no_leaderboard_flag_skips_the_files(tiny_suite: Path, tmp_path: Path,
+                                             capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    code, _, err = run_cli(capsys, "run", tiny_suite, "--results", results, "--executor",
+                           "serial", "--quiet", "--no-leaderboard")
+    assert code == 0, err
+    assert (results / STORE_FILENAME).is_file()
+    assert not (results / "leaderboard").exists()
+
+
+def test_leaderboard_rebuilds_into_out(tiny_suite: Path, tmp_path: Path,
+                                       capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    assert run_cli(capsys, "run", tiny_suite, "--results", results, "--executor", "serial",
+                   "--quiet")[0] == 0
+    before = {n: (results / "leaderboard" / n).read_bytes() for n in LEADERBOARD_FILES}
+    out_dir = tmp_path / "elsewhere" / "board"
+    code, out, err = run_cli(capsys, "leaderboard", "--results", results, "--out", out_dir)
+    assert code == 0, err
+    for name in LEADERBOARD_FILES:
+        # rebuilt from the store alone: byte-identical to what `run` wrote
+        assert (out_dir / name).read_bytes() == before[name], name
+    assert str(out_dir) in one_line(out)
+    code, _, err = run_cli(capsys, "leaderboard", "--results", results)
+    assert code == 0, err
+    assert {n: (results / "leaderboard" / n).read_bytes() for n in LEADERBOARD_FILES} == before
+
+
+def test_leaderboard_without_a_store_exits_2(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, _, err = run_cli(capsys, "leaderboard", "--results", empty)
+    assert code == 2
+    assert "--results" in err and str(empty) in one_line(err)
+    assert not (empty / STORE_FILENAME).exists()
+    assert list(empty.iterdir()) == []
+
+
+def test_a_failed_run_exits_1_and_is_stored(
+        tiny_suite: Path, tmp_path: Path, capsys,  # noqa: ANN001
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    original = DQNAgent.update
+    calls = {"n": 0}
+
+    def update(self: DQNAgent) -> float:
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("boom from the test")
+        return original(self)
+
+    monkeypatch.setattr(DQNAgent, "update", update)
+    results = tmp_path / "results"
+    code, out, err = run_cli(capsys, "run", tiny_suite, "--results", results,
+                             "--executor", "serial")
+    assert code == 1
+    assert sorted(status for _, status, _ in store_rows(results)) == ["failed", "ok"]
+    assert "1 failed" in out
+    assert "boom from the test" in err  # the progress display names the failure
+    # the failed run is listed on the leaderboard, which is still written
+    assert (results / "leaderboard" / "index.html").is_file()
+    monkeypatch.undo()
+    code, out, _ = run_cli(capsys, "run", tiny_suite, "--results", results, "--executor",
+                           "serial", "--quiet")
+    assert code == 0
+    assert [status for _, status, _ in store_rows(results)] == ["ok", "ok"]
+
+
+# -- list -------------------------------------------------------------------------------------
+
+
+def test_list_prints_every_kind_and_the_builtins(capsys) -> None:  # noqa: ANN001
+    code, out, err = run_cli(capsys, "list")
+    assert code == 0, err
+    for kind in ("env", "agent", "critic", "regularizer", "attack", "detector"):
+        assert f"{kind}s (" in out, kind
+    for name in ("dqn", "mlp", "gymnasium/cartpole-physics", "gymnasium/frozenlake-maps",
+                 "fake/corridor"):
+        assert f"  {name} " in out, name
+    assert "n_step = 1" in out  # parameters with their defaults
+
+
+# -- subprocess -------------------------------------------------------------------------------
+
+
+def _command() -> list[str]:
+    script = Path(sys.executable).with_name("bellwether")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "harness"]
+
+
+def _subprocess(*argv: str | Path, cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    return subprocess.run([*_command(), *map(str, argv)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=120, check=False)
+
+
+def test_console_script_runs_a_suite(tiny_suite: Path, tmp_path: Path) -> None:
+    done = _subprocess("run", tiny_suite, "--executor", "serial", "--quiet", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    # the default results folder is ./results
+    assert [s for _, s, _ in store_rows(tmp_path / "results")] == ["ok", "ok"]
+    assert (tmp_path / "results" / "leaderboard" / "index.html").is_file()
+    assert "2 ok" in done.stdout
+
+
+def test_python_dash_m_harness_reports_a_config_error(tiny_suite: Path, tmp_path: Path) -> None:
+    bad = _bad_suite(tiny_suite, 'split = "iid"', 'split = "idd"')
+    done = subprocess.run([sys.executable, "-m", "harness", "validate", str(bad)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 2
+    assert f"{bad}: env[0].split: given 'idd'" in one_line(done.stderr)
+    assert done.stdout == ""
+
+
+# -- the smoke suite --------------------------------------------------------------------------
+
+
+def test_the_smoke_suite_runs_end_to_end(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    code, out, err = run_cli(capsys, "run", ROOT / "suites" / "smoke.toml", "--results",
+                             results, "--executor", "serial", "--quiet")
+    con = sqlite3.connect(results / STORE_FILENAME)
+    rows = con.execute("select env, agent, status, error from runs").fetchall()
+    con.close()
+    assert [r for r in rows if r[2] != "ok"] == []
+    assert code == 0, err
+    assert len(rows) == 3 * 2  # 3 envs x 2 agents x 1 seed
+    assert {r[0] for r in rows} == {"gymnasium/cartpole-physics", "gymnasium/frozenlake-maps",
+                                    "fake/corridor"}
+    for name in LEADERBOARD_FILES:
+        assert (results / "leaderboard" / name).is_file()
