@@ -59,11 +59,29 @@ class SuiteSection(_Strict):
         return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
 
 
+TIERS = ("smoke", "sanity", "full")
+"""Budget tiers (``--bellwether-tier``); ``full`` is the ``[budget]`` table as written."""
+
+Tier = Literal["smoke", "sanity", "full"]
+
+
+class TierBudget(_Strict):
+    """``[budget.tiers.<tier>]``: overrides of ``frames`` / ``eval_episodes`` for one tier."""
+
+    frames: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
+    eval_episodes: Annotated[int, Field(gt=0, le=1000)] | None = None
+
+
 class BudgetSection(_Strict):
-    """``[budget]``: environment frames per run and greedy episodes per level."""
+    """``[budget]``: environment frames per run and greedy episodes per level.
+
+    ``tiers`` optionally overrides either number per tier; a tier that is not declared (and
+    ``full`` unless declared) uses ``frames`` and ``eval_episodes`` as written.
+    """
 
     frames: Annotated[int, Field(gt=0, le=100_000_000)]
     eval_episodes: Annotated[int, Field(gt=0, le=1000)] = 5
+    tiers: dict[Tier, TierBudget] = Field(default_factory=dict)
 
 
 class ComponentRef(_Strict):
@@ -120,12 +138,23 @@ class ExpectEntry(_Strict):
     where: dict[Literal["env", "agent", "attack", "defense"], str] = Field(default_factory=dict)
     min: float | None = None
     max: float | None = None
+    # The baseline gate (harness/gate.py): tolerated worsening, test level, which way is better.
+    margin: Annotated[float, Field(ge=0)] = 0.0
+    alpha: Annotated[float, Field(gt=0, le=0.5)] = 0.05
+    direction: Literal["higher", "lower"] | None = None
 
     @model_validator(mode="after")
     def _has_bound(self) -> ExpectEntry:
         if self.min is None and self.max is None:
             raise ValueError("at least one of min or max")
         return self
+
+    @property
+    def better(self) -> Literal["higher", "lower"]:
+        """``direction`` when given; otherwise ``higher`` when ``min`` is set, else ``lower``."""
+        if self.direction is not None:
+            return self.direction
+        return "higher" if self.min is not None else "lower"
 
 
 class SuiteModel(_Strict):
@@ -256,6 +285,15 @@ class Suite:
     @property
     def expectations(self) -> list[ExpectEntry]:
         return list(self.model.expect)
+
+    def budget(self, tier: Tier = "full") -> BudgetSpec:
+        """The budget of ``tier``: ``[budget]`` with ``[budget.tiers.<tier>]`` applied."""
+        budget = self.model.budget
+        override = budget.tiers.get(tier, TierBudget())
+        return BudgetSpec(
+            frames=override.frames if override.frames is not None else budget.frames,
+            eval_episodes=(override.eval_episodes if override.eval_episodes is not None
+                           else budget.eval_episodes))
 
     def suite_hash(self) -> str:
         """Content hash of the validated suite (key order independent)."""
@@ -442,10 +480,10 @@ def _check_expect(expect: ExpectEntry, suite: Suite, path: str) -> None:
             raise ConfigError(f"{path}.where.{key}", value, labels[key])
 
 
-def expand(suite: Suite) -> list[RunSpec]:
-    """The run matrix env × agent × (none + attacks) × (no defense + defenses) × seed."""
-    budget = BudgetSpec(frames=suite.model.budget.frames,
-                        eval_episodes=suite.model.budget.eval_episodes)
+def expand(suite: Suite, tier: Tier = "full") -> list[RunSpec]:
+    """The run matrix env × agent × (none + attacks) × (no defense + defenses) × seed,
+    with the budget of ``tier`` (see :meth:`Suite.budget`)."""
+    budget = suite.budget(tier)
     specs = []
     for env in suite.envs:
         for agent in suite.agents:

@@ -169,6 +169,19 @@ class LevelFamily(ABC):
     def make_env(self, level: Level) -> gym.Env:
         """Return a fresh gymnasium env for ``level``, wrapped in ``TimeLimit``."""
 
+    def make_vector_env(self, levels: Sequence[Level], num_envs: int) -> gym.vector.VectorEnv:
+        """``num_envs`` training envs, each drawing a level from ``levels`` at every episode start.
+
+        The result uses same-step autoreset (the final observation of an episode that ended is
+        in ``info["final_obs"]``). This default steps ``MultiLevelEnv`` copies in a
+        ``SyncVectorEnv``; a family whose dynamics vectorize overrides it with a native one.
+        """
+        def make() -> gym.Env:
+            return MultiLevelEnv(self.make_env, levels)
+
+        return gym.vector.SyncVectorEnv([make] * num_envs,
+                                        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
     def _check_level(self, level: Level) -> None:
         if level.family != self.family_id:
             raise ValueError(

@@ -8,11 +8,12 @@ Reinforcement Learning", arXiv:1810.12282) and the outer ranges to their E range
 from __future__ import annotations
 
 from itertools import combinations
+from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv, CartPoleVectorEnv
 from pydantic import BeforeValidator, ValidationInfo, field_validator
 
 from harness.envs.base import Level, LevelFamily, make_level
@@ -128,6 +129,59 @@ class CartPolePhysicsEnv(CartPoleEnv):
         self.polemass_length = self.masspole * self.length
 
 
+class CartPolePhysicsVectorEnv(CartPoleVectorEnv):
+    """``num_envs`` CartPoles stepped together as numpy arrays, each with its own level.
+
+    gymnasium's ``CartPoleVectorEnv`` dynamics with the physics attributes turned into
+    per-env arrays (the equations broadcast); every episode start draws a level uniformly from
+    ``levels`` with ``self.np_random``. Autoreset is same-step: an env that ended is reset in
+    the same call and its final observation is in ``info["final_obs"]``. Stepping 8 envs costs
+    a few µs instead of a ``SyncVectorEnv`` round of Python calls.
+    """
+
+    metadata = {**CartPoleVectorEnv.metadata, "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, levels: Sequence[Level], num_envs: int, max_episode_steps: int) -> None:
+        super().__init__(num_envs=num_envs, max_episode_steps=max_episode_steps)
+        self._physics = np.array([[level.params[name] for name in FACTORS] for level in levels])
+        self.level_index = np.zeros(num_envs, dtype=np.int64)
+        for name in FACTORS:
+            setattr(self, name, np.zeros(num_envs))
+
+    def _draw_levels(self, envs: np.ndarray) -> None:
+        chosen = self.np_random.integers(len(self._physics), size=envs.size)
+        self.level_index[envs] = chosen
+        for j, name in enumerate(FACTORS):
+            getattr(self, name)[envs] = self._physics[chosen, j]
+        # derived quantities, recomputed for the new levels
+        self.total_mass = self.masspole + self.masscart
+        self.polemass_length = self.masspole * self.length
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = super().reset(seed=seed, options=options)
+        self._draw_levels(np.arange(self.num_envs))
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                 dict[str, Any]]:
+        obs, reward, terminated, truncated, info = super().step(action)
+        done = terminated | truncated
+        if done.any():
+            ended = np.flatnonzero(done)
+            final_obs = np.empty(self.num_envs, dtype=object)
+            final_obs[ended] = list(obs[ended])
+            # Reset now (same-step), so the parent's next-step reset never fires.
+            self.state[:, ended] = self.np_random.uniform(low=self.low, high=self.high,
+                                                          size=(4, ended.size))
+            self.steps[ended] = 0
+            self.prev_done[ended] = False
+            self._draw_levels(ended)
+            obs = self.state.T.astype(np.float32)
+            info = {"final_obs": final_obs, "_final_obs": done}
+        return obs, reward, terminated, truncated, info
+
+
 @ENVS.register(FAMILY_ID, config=CartPolePhysicsConfig)
 class CartPolePhysicsFamily(LevelFamily):
     """CartPole levels over pole length, pole mass, cart mass, gravity and force (Packer 2018).
@@ -182,6 +236,12 @@ class CartPolePhysicsFamily(LevelFamily):
         self._check_level(level)
         env = CartPolePhysicsEnv(**{name: level.params[name] for name in FACTORS})
         return gym.wrappers.TimeLimit(env, max_episode_steps=self.max_episode_steps)
+
+    def make_vector_env(self, levels: Sequence[Level], num_envs: int) -> gym.vector.VectorEnv:
+        """A native numpy vector env over ``levels`` (see CartPolePhysicsVectorEnv)."""
+        for level in levels:
+            self._check_level(level)
+        return CartPolePhysicsVectorEnv(levels, num_envs, self.max_episode_steps)
 
     def _level(self, physics: dict[str, float]) -> Level:
         label = ",".join(f"{_LABEL_KEYS[name]}={physics[name]:.3g}" for name in FACTORS)

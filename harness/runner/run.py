@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from harness.agents import DivergedError
-from harness.envs import MultiLevelEnv, Split, build_split
+from harness.envs import Split, build_split
 from harness.metrics.generalization import generalization_metrics, overestimation
 from harness.record import RunRecord
 from harness.registry import AGENTS, CRITICS, load_builtin_components
@@ -112,12 +112,8 @@ def _build_agent(spec: RunSpec, split: Split):  # noqa: ANN202 - any registered 
 
 
 def _training_envs(split: Split, num_envs: int) -> gym.vector.VectorEnv:
-    """``num_envs`` level samplers over the training levels; each episode draws a level."""
-    def make() -> gym.Env:
-        return MultiLevelEnv(split.make_env, split.train)
-
-    return gym.vector.SyncVectorEnv([make] * num_envs,
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    """``num_envs`` envs over the training levels; each episode draws a level."""
+    return split.family.make_vector_env(split.train, num_envs)
 
 
 def _evaluate(spec: RunSpec, split: Split, agent) -> dict[str, float]:  # noqa: ANN001

@@ -119,3 +119,26 @@ def test_multilevel_env_over_train_levels_passes_check_env(entry, split):
     env = MultiLevelEnv(built.make_env, built.train)
     _check_env_strictly(env)
     check_env_specs(GymWrapper(MultiLevelEnv(built.make_env, built.train)), seed=0)
+
+
+@pytest.mark.parametrize("entry", FAMILIES, ids=lambda e: e.name)
+def test_training_vector_env_autoresets_in_the_same_step(entry):
+    """What the DQN loop relies on: same-step autoreset with final observations in info."""
+    split = _build(entry, entry.cls.splits[0])
+    envs = split.family.make_vector_env(split.train, 3)
+    assert envs.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    assert envs.single_observation_space == split.make_env(split.train[0]).observation_space
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (3, *envs.single_observation_space.shape)
+    ended = 0
+    for _ in range(3 * split.max_episode_steps):
+        obs, reward, terminated, truncated, info = envs.step(envs.action_space.sample())
+        assert obs.shape[0] == reward.shape[0] == 3
+        for i in np.flatnonzero(terminated | truncated):
+            final = info["final_obs"][i]
+            assert envs.single_observation_space.contains(np.asarray(final, dtype=np.float32))
+            ended += 1
+        if ended >= 3:
+            break
+    assert ended >= 3
+    envs.close()

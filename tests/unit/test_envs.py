@@ -399,3 +399,59 @@ def test_multilevel_env_rejects_levels_with_other_spaces():
     with pytest.raises(ValueError, match="spaces"):
         for seed in range(50):
             env.reset(seed=seed)
+
+
+# -- native vector env --------------------------------------------------------------------
+
+
+def test_cartpole_vector_env_matches_the_per_level_env() -> None:
+    """Same level, same start state, same actions → the same trajectory as CartPolePhysicsEnv."""
+    split = build_split("gymnasium/cartpole-physics", "extrapolation", 3, 2, seed=4)
+    vec = split.family.make_vector_env(split.train, 4)
+    vec.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for env_index in range(4):
+        level = split.train[int(vec.level_index[env_index])]
+        single = split.make_env(level)
+        single.reset(seed=0)
+        single.unwrapped.state = vec.state[:, env_index].copy()
+        for _ in range(30):
+            actions = rng.integers(0, 2, size=4)
+            obs, reward, terminated, truncated, info = vec.step(actions)
+            s_obs, s_reward, s_term, s_trunc, _ = single.step(int(actions[env_index]))
+            assert s_reward == reward[env_index]
+            assert s_term == terminated[env_index]
+            done_obs = info["final_obs"][env_index] if terminated[env_index] else obs[env_index]
+            np.testing.assert_allclose(done_obs, s_obs, rtol=1e-5, atol=1e-6)
+            if terminated[env_index]:
+                break
+        vec.reset(seed=0)
+
+
+def test_cartpole_vector_env_redraws_levels_and_resets_in_the_same_step() -> None:
+    split = build_split("gymnasium/cartpole-physics", "iid", 5, 2, seed=0)
+    vec = split.family.make_vector_env(split.train, 8)
+    assert vec.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    obs, _ = vec.reset(seed=1)
+    seen = set(vec.level_index.tolist())
+    ended = 0
+    for _ in range(300):
+        obs, reward, terminated, truncated, info = vec.step(np.ones(8, dtype=np.int64))
+        done = terminated | truncated
+        if done.any():
+            ended += int(done.sum())
+            for i in np.flatnonzero(done):
+                # the returned obs is already the next episode's start (|x| <= 0.05)
+                assert np.all(np.abs(obs[i]) <= 0.05)
+                assert info["final_obs"][i] is not None
+            seen |= set(vec.level_index.tolist())
+        # derived quantities follow the current level of every env
+        np.testing.assert_allclose(vec.total_mass, vec.masspole + vec.masscart)
+        np.testing.assert_allclose(vec.polemass_length, vec.masspole * vec.length)
+    assert ended > 8
+    assert len(seen) == 5
+    # the level draw is seeded by reset(seed)
+    vec.reset(seed=1)
+    again = split.family.make_vector_env(split.train, 8)
+    again.reset(seed=1)
+    np.testing.assert_array_equal(vec.level_index, again.level_index)
