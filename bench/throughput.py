@@ -2,8 +2,9 @@
 
 Each repeat runs, in this order (so that machine noise is spread over all three):
 
-(a) ``harness``: the ``dqn`` agent, seed 0, of ``suites/quickstart.toml`` through
-    ``harness.runner.run_one`` — exactly as ``bellwether run`` trains and evaluates it.
+(a) ``harness``: the ``dqn`` agent, seed 0, of ``suites/quickstart.toml`` (its env and
+    levels) with ``DQNConfig``'s default hyperparameters — the ones the reference implements —
+    through ``harness.runner.run_one``, exactly as ``bellwether run`` trains and evaluates it.
     Its ``cost/frames_per_s`` times the training loop only (after the envs' first reset), as
     the reference does; ``cost/wall_s`` adds setup, evaluation and the TD-residual scan.
 (b) ``reference-default``: ``bench/reference_dqn.py`` with torch's default Adam (as CleanRL).
@@ -34,6 +35,8 @@ import torch
 # (bench/ is a folder of scripts, not a package).
 from reference_dqn import AdamKind, run_reference_dqn
 
+from harness.agents import DQNConfig
+from harness.critics import MLPCriticConfig
 from harness.runner import run_one
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
@@ -68,7 +71,8 @@ class Sample:
 
 
 def quickstart_dqn_spec(frames: int) -> RunSpec:
-    """The quickstart suite's ``dqn`` seed-0 clean run, with its budget set to ``frames``."""
+    """The quickstart suite's ``dqn`` seed-0 clean run (its env and levels) with DQNConfig's
+    default hyperparameters and its budget set to ``frames``."""
     specs = [s for s in expand(load_suite(SUITE_FILE))
              if s.agent.label == AGENT_LABEL and s.seed == SEED and s.attack is None
              and s.defense is None]
@@ -77,6 +81,11 @@ def quickstart_dqn_spec(frames: int) -> RunSpec:
                            f"found {len(specs)}")
     data = specs[0].model_dump()
     data["budget"] = {**data["budget"], "frames": frames}
+    # The quickstart tunes its agents for 50k frames (3-step returns, a larger buffer); the
+    # reference implements DQNConfig's defaults, so the harness runs those too.
+    data["agent"] = {**data["agent"], "params": DQNConfig().model_dump(mode="json"),
+                     "critic": {**data["agent"]["critic"],
+                                "params": MLPCriticConfig().model_dump(mode="json")}}
     # Validate afresh rather than model_copy, so that nothing cached on the suite's spec
     # (its run_id) survives the budget change.
     return RunSpec.model_validate(data)
