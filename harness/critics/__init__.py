@@ -1,7 +1,25 @@
-"""Q-network bodies (registry ``CRITICS``) and the Q heads agents put on top of them."""
+"""Q-network bodies (registry ``CRITICS``) and the Q heads agents put on top of them.
 
-from harness.critics.heads import DuelingHead, LinearQHead, QNetwork, build_q_network
-from harness.critics.mlp import MLPCritic, MLPCriticConfig
+A critic body is built as ``cls(config, observation_shape)``, maps observations to features
+``[B, feature_dim]`` and declares the ``observation_kinds`` it reads (``flat`` vectors or
+``entities`` rows); ``q_head`` says which head the agent puts on it.
+"""
 
-__all__ = ["DuelingHead", "LinearQHead", "MLPCritic", "MLPCriticConfig", "QNetwork",
-           "build_q_network"]
+from harness.critics.attention import (
+    EgoAttentionConfig,
+    EgoAttentionCritic,
+    TokenAttentionConfig,
+    TokenAttentionCritic,
+)
+from harness.critics.heads import (
+    DuelingHead,
+    LinearQHead,
+    QNetwork,
+    build_q_network,
+    parameter_count,
+)
+from harness.critics.mlp import DuelingCritic, MLPCritic, MLPCriticConfig
+
+__all__ = ["DuelingCritic", "DuelingHead", "EgoAttentionConfig", "EgoAttentionCritic",
+           "LinearQHead", "MLPCritic", "MLPCriticConfig", "QNetwork", "TokenAttentionConfig",
+           "TokenAttentionCritic", "build_q_network", "parameter_count"]

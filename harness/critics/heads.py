@@ -43,6 +43,13 @@ class QNetwork(nn.Module):
 
 
 def build_q_network(body: nn.Module, num_actions: int, *, dueling: bool) -> QNetwork:
-    """Put a linear or dueling head on ``body`` (which exposes ``feature_dim``)."""
+    """Put a linear or dueling head on ``body`` (which exposes ``feature_dim``); a body whose
+    class declares ``q_head = "dueling"`` always gets the dueling head."""
+    dueling = dueling or getattr(body, "q_head", "linear") == "dueling"
     head_cls = DuelingHead if dueling else LinearQHead
     return QNetwork(body, head_cls(body.feature_dim, num_actions))
+
+
+def parameter_count(module: nn.Module) -> int:
+    """Number of trainable scalars in ``module``."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)

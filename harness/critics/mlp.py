@@ -27,6 +27,7 @@ class MLPCritic(nn.Module):
     """Flat observation → features through torchrl's MLP; the agent adds the Q head."""
 
     observation_kinds: ClassVar[frozenset[str]] = frozenset({"flat"})
+    q_head: ClassVar[str] = "linear"
 
     def __init__(self, config: MLPCriticConfig, observation_shape: tuple[int, ...]) -> None:
         super().__init__()
@@ -38,3 +39,10 @@ class MLPCritic(nn.Module):
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         return self.net(observation)
+
+
+@CRITICS.register("dueling", config=MLPCriticConfig)
+class DuelingCritic(MLPCritic):
+    """The MLP body with a dueling head, Q = V + A − mean A (Wang et al. 2016)."""
+
+    q_head: ClassVar[str] = "dueling"

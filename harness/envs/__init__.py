@@ -1,7 +1,8 @@
 """Level families and splits.
 
 Importing this package registers the built-in families in ``ENVS``:
-``gymnasium/cartpole-physics``, ``gymnasium/frozenlake-maps`` and ``fake/corridor``.
+``gymnasium/cartpole-physics``, ``gymnasium/frozenlake-maps``, and the test families
+``fake/corridor`` and ``fake/entity-corridor``.
 Optional backends (highway-env, metaworld) are never imported here.
 
 Example::
@@ -13,7 +14,7 @@ Example::
 """
 
 # Imported for their side effect: each module registers its family in ENVS.
-from harness.envs import cartpole, fake, frozenlake  # noqa: F401
+from harness.envs import cartpole, fake, fake_entities, frozenlake  # noqa: F401
 from harness.envs.base import (
     Level,
     LevelFamily,

@@ -91,6 +91,9 @@ class FakeCorridorFamily(LevelFamily):
     splits: ClassVar[tuple[str, ...]] = ("iid",)
     has_success: ClassVar[bool] = True
     reference_return: ClassVar[float] = 1.0
+    # The smallest corridor config (min_length = max_length = 2) observes 3 dims.
+    trigger_dims: ClassVar[int | None] = 3
+    num_actions: ClassVar[int | None] = 2
 
     config: FakeCorridorConfig
 
@@ -135,5 +138,5 @@ class FakeCorridorFamily(LevelFamily):
         return gym.wrappers.TimeLimit(env, max_episode_steps=self.max_episode_steps)
 
     def _level(self, length: int, start: int) -> Level:
-        return make_level(FAMILY_ID, {"length": length, "start": start},
+        return make_level(self.family_id, {"length": length, "start": start},
                           f"len={length},start={start}")

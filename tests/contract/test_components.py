@@ -36,7 +36,7 @@ SMALL_AGENT_PARAMS: dict[str, Any] = {"learning_starts": 32, "batch_size": 16,
                                       "train_every_frames": 4}
 SMALL_CRITIC_PARAMS: dict[str, Any] = {"hidden": [16]}
 # A batch shape for every observation kind a critic may declare.
-OBSERVATION_SHAPES: dict[str, tuple[int, ...]] = {"flat": (11,)}
+OBSERVATION_SHAPES: dict[str, tuple[int, ...]] = {"flat": (11,), "entities": (5, 3)}
 
 CRITIC_ENTRIES = [pytest.param(e, id=e.name) for e in CRITICS]
 AGENT_ENTRIES = [pytest.param(e, id=e.name) for e in AGENTS]
@@ -92,6 +92,69 @@ def _same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
 
 
 # -- critics ----------------------------------------------------------------------------------
+
+# A fake family for every observation kind a critic may read.
+FAKE_FAMILY_OF_KIND = {"flat": "fake/corridor", "entities": "fake/entity-corridor"}
+
+
+def _critic_agent(entry, seed: int):  # noqa: ANN001, ANN202
+    """DQN on the critic's default config, on the fake family of its observation kind."""
+    split = build_split(FAKE_FAMILY_OF_KIND[sorted(entry.cls.observation_kinds)[0]], "iid", 3, 2,
+                        seed=0)
+    _seed_everything(seed)
+    probe = split.make_env(split.train[0])
+    shape, actions = tuple(probe.observation_space.shape), int(probe.action_space.n)
+    probe.close()
+    body = entry.cls(entry.config(), shape)
+    dqn = AGENTS.get("dqn")
+    config = dqn.config.model_validate(_known(SMALL_AGENT_PARAMS, dqn.config))
+    return dqn.cls(config, body, shape, actions, total_frames=FRAMES, seed=seed), split
+
+
+@pytest.mark.parametrize("entry", CRITIC_ENTRIES)
+def test_critic_trains_round_trips_and_is_deterministic(entry) -> None:  # noqa: ANN001
+    """Default config, FRAMES frames of DQN on a fake env, state_dict round trip, seeding."""
+    agent, split = _critic_agent(entry, seed=0)
+    stats = _train(agent, split, seed=0)
+    assert stats.updates > 0
+    obs = _observations(split)
+    q = agent.q_values(obs)
+    assert q.shape == (obs.shape[0], 2) and np.isfinite(q).all()
+    clone, _ = _critic_agent(entry, seed=5)
+    clone.qnet.load_state_dict(agent.qnet.state_dict())
+    np.testing.assert_array_equal(clone.q_values(obs), q)
+    again, _ = _critic_agent(entry, seed=0)
+    _train(again, split, seed=0)
+    np.testing.assert_array_equal(again.q_values(obs), q)
+    other, _ = _critic_agent(entry, seed=1)
+    _train(other, split, seed=1)
+    assert not np.array_equal(other.q_values(obs), q)
+
+
+def test_ego_attention_matches_the_published_parameter_count() -> None:
+    """Leurent & Mercat 2019 / rl-agents: 34,243 parameters for [15, 7] inputs and 3 actions."""
+    from harness.critics import build_q_network, parameter_count
+
+    entry = CRITICS.get("ego_attention")
+    body = entry.cls(entry.config(), (15, 7))
+    assert parameter_count(build_q_network(body, 3, dueling=False)) == 34_243
+
+
+def test_ego_attention_ignores_absent_rows_and_the_order_of_others() -> None:
+    entry = CRITICS.get("ego_attention")
+    torch.manual_seed(0)
+    body = entry.cls(entry.config(), (5, 4))
+    rows = torch.rand(2, 5, 4)
+    rows[..., 0] = 1.0
+    rows[:, 4, 0] = 0.0  # row 4 absent
+    base = body(rows)
+    changed = rows.clone()
+    changed[:, 4, 1:] = torch.rand(2, 3) * 100  # an absent row's content does not matter
+    torch.testing.assert_close(body(changed), base)
+    shuffled = rows[:, [0, 3, 1, 2, 4]]  # permuting the others does not either
+    torch.testing.assert_close(body(shuffled), base)
+    assert body.attention_weights.shape == (2, 2, 5)
+    assert torch.all(body.attention_weights[..., 4] < 1e-6)
 
 
 @pytest.mark.parametrize("entry", CRITIC_ENTRIES)

@@ -156,7 +156,7 @@ def test_expect_is_validated(write_suite):
 
 
 def test_unknown_attack_id_is_a_config_error(write_suite):
-    err = _error(write_suite, BASE + '\n[[attack]]\nid = "reward_flip"\n')
+    err = _error(write_suite, BASE + '\n[[attack]]\nid = "no_such_attack"\n')
     assert err.path == "attack[0].id"
 
 
@@ -178,3 +178,15 @@ def test_committed_suites_validate():
     suites = Path(__file__).resolve().parents[2] / "suites"
     for path in sorted(suites.glob("*.toml")):
         assert expand(load_suite(path)), path
+
+
+def test_a_critic_that_cannot_read_the_observations_is_rejected(write_suite):
+    err = _error(write_suite, BASE + 'critic = { id = "ego_attention" }\n')
+    assert err.path == "agent[0].critic.id"
+    assert "entities" in err.allowed and "flat" in err.allowed
+
+
+def test_attention_critic_params_are_validated(write_suite):
+    err = _error(write_suite, BASE + 'critic = { id = "token_attention", params = { token_dim = 33 } }\n')
+    assert err.path == "agent[0].critic.params"
+    assert "heads" in str(err)
