@@ -1,4 +1,4 @@
-"""The ``bellwether`` command: run | validate | leaderboard | list.
+"""The ``bellwether`` command: run | validate | leaderboard | compare | list.
 
 Exit codes: 0 every run ok, 1 some run failed or diverged, 2 a config or usage error (and
 then nothing is written).
@@ -46,6 +46,20 @@ def build_parser() -> argparse.ArgumentParser:
     board.add_argument("--out", type=Path, default=None,
                        help="output folder (default: <results>/leaderboard)")
 
+    compare = sub.add_parser(
+        "compare", help="gate a suite's runs against a baseline (runs what is missing)")
+    compare.add_argument("suite", type=Path, help="a suite .toml file")
+    compare.add_argument("--baseline", type=Path, required=True,
+                         help="baseline JSON, e.g. results/baselines/NAME.json")
+    compare.add_argument("--results", type=Path, default=DEFAULT_RESULTS,
+                         help="results folder (default: results)")
+    compare.add_argument("--tier", choices=("smoke", "sanity", "full"), default="full",
+                         help="budget tier (default: full)")
+    compare.add_argument("--executor", choices=("serial", "process"), default="process",
+                         help="where missing runs execute (default: process)")
+    compare.add_argument("--save", action="store_true",
+                         help="write the runs as the baseline instead of comparing")
+
     sub.add_parser("list", help="list every registered component with its parameters")
     return parser
 
@@ -65,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Console(highlight=False, soft_wrap=True)
     err = Console(stderr=True, highlight=False, soft_wrap=True)
     handler = {"run": _cmd_run, "validate": _cmd_validate, "leaderboard": _cmd_leaderboard,
-               "list": _cmd_list}[args.command]
+               "compare": _cmd_compare, "list": _cmd_list}[args.command]
     return handler(args, out, err)
 
 
@@ -140,6 +154,51 @@ def _write_leaderboard(store, out_dir: Path, out: Console) -> None:  # noqa: ANN
     paths = write_leaderboard(store, out_dir)
     html = next((p for p in paths if p.suffix == ".html"), paths[0])
     out.print(f"leaderboard: {html}", markup=False)
+
+
+def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
+    """Exit 0: no cell regressed (underpowered cells are listed); 1: a cell regressed or a run
+    failed; 2: config error or a refused baseline (nothing compared)."""
+    from harness.baseline import (
+        BaselineError, build_baseline, collect_runs, gate_suite, load_baselines,
+        select_baseline, write_baselines,
+    )
+    from harness.runner import run_suite
+    from harness.store import Store, StoreError
+    from harness.suite import expand
+
+    suite = _load(args.suite, err)
+    if suite is None:
+        return EXIT_CONFIG
+    try:
+        baseline = None if args.save else select_baseline(
+            load_baselines(args.baseline), suite, args.tier, args.baseline)
+        store = Store.in_results(args.results)
+    except (BaselineError, StoreError) as exc:
+        err.print(f"error: {exc}", markup=False)
+        return EXIT_CONFIG
+    with store:
+        specs = expand(suite, args.tier)
+        outcome = run_suite(specs, store, executor=args.executor)
+        runs = collect_runs(specs, store)
+    out.print(f"{suite.name} (tier {args.tier}): {outcome.summary()}", markup=False)
+    try:
+        if baseline is None:
+            path = write_baselines(args.baseline, [build_baseline(suite, args.tier, runs)])
+            out.print(f"baseline written: {path}", markup=False)
+            return EXIT_OK
+        gates = gate_suite(suite, runs, baseline)
+    except BaselineError as exc:
+        err.print(f"error: {exc}", markup=False)
+        return EXIT_RUN_FAILED if args.save else EXIT_CONFIG
+    for gate in gates:
+        text = gate.describe() if gate.outcome in ("regressed", "failed") else (
+            f"{gate.label}: {gate.result.describe() if gate.result else gate.outcome}")
+        out.print(text, markup=False)
+    counts = {k: sum(g.outcome == k for g in gates)
+              for k in ("ok", "regressed", "underpowered", "failed")}
+    out.print("gate: " + ", ".join(f"{n} {k}" for k, n in counts.items()), markup=False)
+    return EXIT_RUN_FAILED if counts["regressed"] or counts["failed"] else EXIT_OK
 
 
 def _cmd_list(args: argparse.Namespace, out: Console, err: Console) -> int:

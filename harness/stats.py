@@ -62,7 +62,8 @@ _ROW_KERNELS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 }
 
 
-def _kernel(stat: str) -> Callable[[np.ndarray], np.ndarray]:
+def row_statistic(stat: str) -> Callable[[np.ndarray], np.ndarray]:
+    """The statistic ``stat`` (a key of STATS) as a vectorised ``[reps, n] -> [reps]`` function."""
     try:
         return _ROW_KERNELS[stat]
     except KeyError:
@@ -159,7 +160,7 @@ def stratified_bootstrap_ci(
         ValueError: unknown ``stat``, ``reps < 1``, ``alpha`` outside (0, 1), or scores with
             more than two dimensions.
     """
-    kernel = _kernel(stat)
+    kernel = row_statistic(stat)
     if reps < 1:
         raise ValueError(f"reps: given {reps}; allowed an integer >= 1 (default {DEFAULT_REPS})")
     if not 0.0 < alpha < 1.0:
@@ -246,7 +247,7 @@ def summarize(
     low, high = stratified_bootstrap_ci(values, stat=stat, reps=reps, alpha=alpha, seed=seed)
     return Summary(
         n=int(_finite_flat(values).size),
-        value=_apply(_kernel(stat), values),
+        value=_apply(row_statistic(stat), values),
         ci_low=low,
         ci_high=high,
         mean=mean(values),
