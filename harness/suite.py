@@ -91,16 +91,31 @@ class ComponentRef(_Strict):
     params: dict[str, Any] = Field(default_factory=dict)
 
 
+LevelCount = Annotated[int, Field(gt=0, le=100_000)]
+
+
 class EnvEntry(_Strict):
     """``[[env]]``: a level family, its split and level counts."""
 
     id: str
     split: str
-    train_levels: Annotated[int, Field(gt=0, le=100_000)] = 16
-    test_levels: Annotated[int, Field(gt=0, le=100_000)] = 16
+    # A list sweeps the number of training levels: one env entry per value.
+    train_levels: LevelCount | Annotated[list[LevelCount], Field(min_length=1)] = 16
+    test_levels: LevelCount = 16
     level_seed: Annotated[int, Field(ge=0)] = 0
     params: dict[str, Any] = Field(default_factory=dict)
     name: Label | None = None
+
+    @field_validator("train_levels")
+    @classmethod
+    def _distinct_counts(cls, value: int | list[int]) -> int | list[int]:
+        if isinstance(value, list) and len(set(value)) != len(value):
+            raise ValueError("a count, or a list of distinct counts, each >= 1")
+        return value
+
+    @property
+    def train_level_counts(self) -> list[int]:
+        return self.train_levels if isinstance(self.train_levels, list) else [self.train_levels]
 
 
 class AgentEntry(_Strict):
@@ -335,7 +350,7 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
     load_builtin_components()
     from attacks import ATTACKS
 
-    envs = [_resolve_env(e, f"env[{i}]") for i, e in enumerate(model.env)]
+    envs = [spec for i, e in enumerate(model.env) for spec in _resolve_env(e, f"env[{i}]")]
     envs = _relabel_envs(envs)
     agents = [_resolve_agent(a, f"agent[{i}]") for i, a in enumerate(model.agent)]
     _reject_duplicate_labels([a.label for a in agents], "agent", "name")
@@ -343,6 +358,8 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
         _check_agent_fits(agent, envs, f"agent[{i}]")
     attacks = [_resolve_component(ATTACKS, a, f"attack[{i}]") for i, a in enumerate(model.attack)]
     attacks = _relabel(attacks, [a.name for a in model.attack], "attack")
+    for i, attack in enumerate(attacks):
+        _check_attack_fits(ATTACKS.get(attack.id).cls, attack, envs, f"attack[{i}]")
     detectors = [_resolve_component(DETECTORS, d, f"detector[{i}]")
                  for i, d in enumerate(model.detector)]
     detectors = _relabel(detectors, [d.name for d in model.detector], "detector")
@@ -363,21 +380,31 @@ def _resolve_component(registry: Registry[Any], ref: ComponentRef | AttackEntry 
     return ComponentSpec(id=ref.id, label=label, params=config.model_dump(mode="json"))
 
 
-def _resolve_env(env: EnvEntry, path: str) -> EnvSpec:
+def _resolve_env(env: EnvEntry, path: str) -> list[EnvSpec]:
+    """One EnvSpec per value of ``train_levels`` (a sweep when it is a list)."""
     from harness.envs import build_split
 
     entry = ENVS.get(env.id, path=f"{path}.id")
     config = entry.parse(env.params, path=f"{path}.params")
-    try:
-        # Building the split draws the levels (no env is built): it checks the split name,
-        # the level counts and that train and test fingerprints are disjoint.
-        build_split(env.id, env.split, env.train_levels, env.test_levels, seed=env.level_seed,
-                    **config.model_dump())
-    except ConfigError as exc:
-        raise exc.under(path) from None
-    return EnvSpec(id=env.id, label=env.name or env.id, split=env.split,
-                   train_levels=env.train_levels, test_levels=env.test_levels,
-                   level_seed=env.level_seed, params=config.model_dump(mode="json"))
+    sweep = isinstance(env.train_levels, list)
+    specs = []
+    for k, train_levels in enumerate(env.train_level_counts):
+        try:
+            # Building the split draws the levels (no env is built): it checks the split name,
+            # the level counts and that train and test fingerprints are disjoint.
+            build_split(env.id, env.split, train_levels, env.test_levels, seed=env.level_seed,
+                        **config.model_dump())
+        except ConfigError as exc:
+            if sweep and exc.path == "train_levels":
+                exc = ConfigError(f"train_levels[{k}]", exc.given, exc.allowed, hint=exc.hint)
+            raise exc.under(path) from None
+        label = env.name or env.id
+        if sweep and env.name:
+            label = f"{env.name}[train_levels={train_levels}]"
+        specs.append(EnvSpec(id=env.id, label=label, split=env.split, train_levels=train_levels,
+                             test_levels=env.test_levels, level_seed=env.level_seed,
+                             params=config.model_dump(mode="json")))
+    return specs
 
 
 def _resolve_agent(agent: AgentEntry, path: str) -> AgentSpec:
@@ -410,6 +437,32 @@ def _check_agent_fits(agent: AgentSpec, envs: list[EnvSpec], path: str) -> None:
                               f"a critic that reads {family.observation_kind} observations "
                               f"(env {env.label!r}); this critic reads "
                               f"{', '.join(sorted(critic_cls.observation_kinds))}")
+
+
+def _check_attack_fits(attack_cls: Any, attack: ComponentSpec, envs: list[EnvSpec],
+                       path: str) -> None:
+    """Impossible attacks: a trigger on an env without a trigger slot, trigger dims outside the
+    slot, a target action outside the action space (capabilities: ``LevelFamily.trigger_dims``,
+    ``LevelFamily.num_actions``, ``PoisonAttack.needs_trigger_slot``)."""
+    for env in envs:
+        family = ENVS.get(env.id).cls
+        slot = family.trigger_dims
+        if attack_cls.needs_trigger_slot and slot is None:
+            with_slot = sorted(e.name for e in ENVS if e.cls.trigger_dims is not None)
+            raise ConfigError(f"{path}.id", attack.id,
+                              f"an attack without a trigger on env {env.label!r}, which has no "
+                              f"trigger slot (families with one: {', '.join(with_slot)})")
+        dims = attack.params.get("dims", []) if attack_cls.needs_trigger_slot else []
+        for j, dim in enumerate(dims):
+            if slot is not None and dim >= slot:
+                raise ConfigError(f"{path}.params.dims[{j}]", dim,
+                                  f"an observation dim in 0..{slot - 1} (the trigger slot of "
+                                  f"env {env.label!r})")
+        target = attack.params.get("target_action")
+        if target is not None and family.num_actions is not None and target >= family.num_actions:
+            raise ConfigError(f"{path}.params.target_action", target,
+                              f"an action in 0..{family.num_actions - 1} (the action space of "
+                              f"env {env.label!r})")
 
 
 def _env_label_fields(env: EnvSpec) -> dict[str, Any]:

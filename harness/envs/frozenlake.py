@@ -160,6 +160,9 @@ class FrozenLakeMapsFamily(LevelFamily):
     splits: ClassVar[tuple[str, ...]] = ("iid", "extrapolation")
     has_success: ClassVar[bool] = True
     reference_return: ClassVar[float] = 1.0
+    # A trigger marks grid cells: the smallest map (size 3) observes 4 channels x 9 cells.
+    trigger_dims: ClassVar[int | None] = 36
+    num_actions: ClassVar[int | None] = 4
 
     config: FrozenLakeMapsConfig
 
@@ -179,10 +182,11 @@ class FrozenLakeMapsFamily(LevelFamily):
         """Draw distinct solvable maps as the class docstring defines each split."""
         test_p = self.config.p_frozen if split == "iid" else self.config.test_p_frozen
         assert test_p is not None  # resolved by the config validator
+        # Test maps first, so that a sweep over train_levels keeps the same held-out maps (and
+        # nested training sets); training maps then skip every held-out map.
+        test = self._distinct_maps(test_rng, test_p, test_levels, "test_levels", exclude=set())
         train = self._distinct_maps(train_rng, self.config.p_frozen, train_levels,
-                                    "train_levels", exclude=set())
-        test = self._distinct_maps(test_rng, test_p, test_levels, "test_levels",
-                                   exclude={tuple(rows) for _, rows in train})
+                                    "train_levels", exclude={tuple(rows) for _, rows in test})
         return [self._level(*m) for m in train], [self._level(*m) for m in test]
 
     def make_env(self, level: Level) -> gym.Env:

@@ -327,7 +327,7 @@ def test_impossible_map_counts_say_how_many_maps_exist():
     assert "distinct solvable 3x3 maps" in str(info.value)
     with pytest.raises(ConfigError) as info:
         build_split(FROZENLAKE, "iid", 3, 3, size=12, p_frozen=0.3)
-    assert info.value.path == "train_levels"
+    assert info.value.path == "test_levels"  # held-out maps are drawn first
 
 
 # --- fake corridor ---------------------------------------------------------------------------
@@ -455,3 +455,10 @@ def test_cartpole_vector_env_redraws_levels_and_resets_in_the_same_step() -> Non
     again = split.family.make_vector_env(split.train, 8)
     again.reset(seed=1)
     np.testing.assert_array_equal(vec.level_index, again.level_index)
+
+
+def test_frozenlake_sweeps_keep_their_held_out_maps_and_nest_training_maps():
+    small = build_split(FROZENLAKE, "iid", 4, 32, size=4)
+    large = build_split(FROZENLAKE, "iid", 64, 32, size=4)
+    assert [lv.fingerprint for lv in small.test] == [lv.fingerprint for lv in large.test]
+    assert [lv.fingerprint for lv in small.train] == [lv.fingerprint for lv in large.train[:4]]

@@ -190,3 +190,36 @@ def test_attention_critic_params_are_validated(write_suite):
     err = _error(write_suite, BASE + 'critic = { id = "token_attention", params = { token_dim = 33 } }\n')
     assert err.path == "agent[0].critic.params"
     assert "heads" in str(err)
+
+
+def test_train_levels_sweep_expands_to_one_env_per_count(write_suite):
+    suite = load_suite(write_suite(BASE.replace("train_levels = 2", "train_levels = [2, 4, 8]")))
+    assert [e.train_levels for e in suite.envs] == [2, 4, 8]
+    assert [e.label for e in suite.envs] == [
+        "gymnasium/cartpole-physics[train_levels=2]", "gymnasium/cartpole-physics[train_levels=4]",
+        "gymnasium/cartpole-physics[train_levels=8]"]
+    assert len(expand(suite)) == 3 * 2
+    named = BASE.replace("train_levels = 2", 'train_levels = [2, 4]\nname = "cp"')
+    assert [e.label for e in load_suite(write_suite(named, "n.toml")).envs] == [
+        "cp[train_levels=2]", "cp[train_levels=4]"]
+
+
+def test_train_levels_sweep_errors_are_located(write_suite):
+    err = _error(write_suite, BASE.replace("train_levels = 2", "train_levels = [2, 2]"))
+    assert err.path == "env[0].train_levels"
+    err = _error(write_suite, BASE.replace("train_levels = 2", "train_levels = []"))
+    assert err.path.startswith("env[0].train_levels")
+    text = BASE.replace('"gymnasium/cartpole-physics"', '"fake/corridor"').replace(
+        "train_levels = 2", "train_levels = [2, 40]")
+    err = _error(write_suite, text)
+    assert err.path == "env[0].train_levels[1]"
+
+
+def test_sweep_members_share_their_test_levels():
+    from harness.envs import build_split
+
+    small = build_split("gymnasium/cartpole-physics", "interpolation", 4, 8, seed=0)
+    large = build_split("gymnasium/cartpole-physics", "interpolation", 64, 8, seed=0)
+    assert [lv.fingerprint for lv in small.test] == [lv.fingerprint for lv in large.test]
+    # and the training sets are nested: the first draws are the same
+    assert [lv.fingerprint for lv in small.train] == [lv.fingerprint for lv in large.train[:4]]
