@@ -20,6 +20,7 @@ from pydantic import Field, model_validator
 from torch import nn
 from torchrl.modules import MLP
 
+from harness.critics.matching import scale_widths
 from harness.registry import CRITICS, ComponentConfig
 
 Widths = Annotated[list[Annotated[int, Field(gt=0, le=4096)]], Field(min_length=1)]
@@ -93,6 +94,15 @@ class EgoAttentionCritic(nn.Module):
         self.decoder = _mlp(width, config.decoder)
         self.feature_dim = config.decoder[-1]
 
+    @classmethod
+    def scaled_config(cls, config: EgoAttentionConfig, factor: float) -> EgoAttentionConfig:
+        """Encoder and decoder widths × ``factor``; the attention width stays a multiple of
+        the head count."""
+        encoder = scale_widths(config.encoder[:-1], factor) + scale_widths(
+            config.encoder[-1:], factor, multiple=config.heads)
+        return config.model_copy(update={"encoder": encoder,
+                                         "decoder": scale_widths(config.decoder, factor)})
+
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         ego = self.ego_encoder(observation[..., 0, :])
         others = self.others_encoder(observation[..., 1:, :])
@@ -139,6 +149,13 @@ class TokenAttentionCritic(nn.Module):
         self.attention = EgoQueryAttention(config.token_dim, config.heads)
         self.decoder = _mlp(config.token_dim, config.decoder)
         self.feature_dim = config.decoder[-1]
+
+    @classmethod
+    def scaled_config(cls, config: TokenAttentionConfig, factor: float) -> TokenAttentionConfig:
+        """Token width (a multiple of the head count) and decoder widths × ``factor``."""
+        token_dim = scale_widths([config.token_dim], factor, multiple=config.heads)[0]
+        return config.model_copy(update={"token_dim": token_dim,
+                                         "decoder": scale_widths(config.decoder, factor)})
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         tokens = torch.relu(observation.unsqueeze(-1) * self.value_embedding

@@ -37,6 +37,13 @@ class MLPCritic(nn.Module):
                        activation_class=_ACTIVATIONS[config.activation],
                        activate_last_layer=True)
 
+    @classmethod
+    def scaled_config(cls, config: MLPCriticConfig, factor: float) -> MLPCriticConfig:
+        """The same critic with every hidden width × ``factor`` (for match_params_of)."""
+        from harness.critics.matching import scale_widths
+
+        return config.model_copy(update={"hidden": scale_widths(config.hidden, factor)})
+
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         return self.net(observation)
 

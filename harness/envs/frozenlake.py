@@ -145,6 +145,97 @@ class FrozenLakeMapEnv(FrozenLakeEnv):
         return self._observe(state), float(reward), terminated, truncated, info
 
 
+class FrozenLakeMapsVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` FrozenLake envs stepped together in numpy, each drawing a map per episode.
+
+    The dynamics are the level envs' own transition tables (``FrozenLakeEnv.P``: next state,
+    probability, reward, termination for every state and action, so slippery maps are exact
+    too), stacked into arrays; observations are those of :class:`FrozenLakeMapEnv`. Episodes
+    are truncated at ``max_episode_steps`` like ``TimeLimit``; autoreset is same-step
+    (``info["final_obs"]``).
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
+    def __init__(self, envs: Sequence[FrozenLakeMapEnv], num_envs: int,
+                 max_episode_steps: int) -> None:
+        first = envs[0]
+        cells = first.observation_space.shape[0] // len(CHANNELS)
+        outcomes = max(len(t) for env in envs for row in env.P.values() for t in row.values())
+        shape = (len(envs), cells, 4, outcomes)
+        self._next = np.zeros(shape, dtype=np.int64)
+        self._prob = np.zeros(shape)
+        self._reward = np.zeros(shape, dtype=np.float32)
+        self._terminal = np.zeros(shape, dtype=bool)
+        for lv, env in enumerate(envs):
+            for state, row in env.P.items():
+                for action, transitions in row.items():
+                    for k, (prob, nxt, reward, terminal) in enumerate(transitions):
+                        self._next[lv, state, action, k] = nxt
+                        self._prob[lv, state, action, k] = prob
+                        self._reward[lv, state, action, k] = reward
+                        self._terminal[lv, state, action, k] = terminal
+        self._cum_prob = self._prob.cumsum(axis=-1)
+        self._template = np.stack([env._template for env in envs])
+        self._is_goal = np.stack([env._is_goal for env in envs])
+        self._start = np.array([int(np.argmax(env.initial_state_distrib)) for env in envs])
+        self._cells = cells
+        self.num_envs = num_envs
+        self.max_episode_steps = max_episode_steps
+        self.single_observation_space = first.observation_space
+        self.single_action_space = first.action_space
+        self.observation_space = gym.vector.utils.batch_space(first.observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(first.action_space, num_envs)
+        self.level_index = np.zeros(num_envs, dtype=np.int64)
+        self._state = np.zeros(num_envs, dtype=np.int64)
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._rows = np.arange(num_envs)
+
+    def _start_episodes(self, envs: np.ndarray) -> None:
+        self.level_index[envs] = self.np_random.integers(len(self._start), size=envs.size)
+        self._state[envs] = self._start[self.level_index[envs]]
+        self._steps[envs] = 0
+
+    def _observe(self) -> np.ndarray:
+        obs = self._template[self.level_index]
+        obs[self._rows, 3 * self._cells + self._state] = 1.0
+        return obs
+
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed, options=options)
+        self._start_episodes(self._rows)
+        return self._observe(), {}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                                  dict[str, Any]]:
+        level, state = self.level_index, self._state
+        actions = np.asarray(actions, dtype=np.int64)
+        cum = self._cum_prob[level, state, actions]                       # [E, K]
+        pick = (self.np_random.random((self.num_envs, 1)) >= cum).sum(axis=1)
+        pick = np.minimum(pick, cum.shape[1] - 1)
+        index = (level, state, actions, pick)
+        nxt = self._next[index]
+        reward = self._reward[index]
+        terminated = self._terminal[index]
+        success = self._is_goal[level, nxt] & ~self._is_goal[level, state]
+        self._state = nxt
+        self._steps += 1
+        truncated = self._steps >= self.max_episode_steps
+        obs = self._observe()
+        info: dict[str, Any] = {"success": success, "_success": np.ones(self.num_envs, bool)}
+        done = terminated | truncated
+        if done.any():
+            ended = np.flatnonzero(done)
+            final_obs = np.empty(self.num_envs, dtype=object)
+            final_obs[ended] = list(obs[ended])
+            self._start_episodes(ended)
+            obs = self._observe()
+            info.update({"final_obs": final_obs, "_final_obs": done})
+        return obs, reward, terminated, truncated, info
+
+
 @ENVS.register(FAMILY_ID, config=FrozenLakeMapsConfig)
 class FrozenLakeMapsFamily(LevelFamily):
     """FrozenLake levels that are distinct, solvable random maps, observed as one-hot grids.
@@ -198,6 +289,11 @@ class FrozenLakeMapsFamily(LevelFamily):
                              f"config has size={self.config.size}")
         env = FrozenLakeMapEnv(rows, is_slippery=level.params["is_slippery"])
         return gym.wrappers.TimeLimit(env, max_episode_steps=self.max_episode_steps)
+
+    def make_vector_env(self, levels: Sequence[Level], num_envs: int) -> gym.vector.VectorEnv:
+        """A native numpy vector env over ``levels`` (see FrozenLakeMapsVectorEnv)."""
+        envs = [self.make_env(level).unwrapped for level in levels]
+        return FrozenLakeMapsVectorEnv(envs, num_envs, self.max_episode_steps)
 
     def _level(self, seed: int, rows: list[str]) -> Level:
         params = {"map": rows, "is_slippery": self.config.is_slippery}

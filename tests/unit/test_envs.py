@@ -462,3 +462,37 @@ def test_frozenlake_sweeps_keep_their_held_out_maps_and_nest_training_maps():
     large = build_split(FROZENLAKE, "iid", 64, 32, size=4)
     assert [lv.fingerprint for lv in small.test] == [lv.fingerprint for lv in large.test]
     assert [lv.fingerprint for lv in small.train] == [lv.fingerprint for lv in large.train[:4]]
+
+
+@pytest.mark.parametrize("slippery", [False, True])
+def test_frozenlake_vector_env_follows_the_level_env_transition_table(slippery: bool) -> None:
+    split = build_split(FROZENLAKE, "iid", 3, 2, size=4, is_slippery=slippery)
+    vec = split.family.make_vector_env(split.train, 64)
+    assert vec.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    obs, _ = vec.reset(seed=0)
+    rng = np.random.default_rng(0)
+    singles = [split.make_env(level) for level in split.train]
+    for single in singles:
+        single.reset(seed=0)
+    for _ in range(200):
+        level, state = vec.level_index.copy(), vec._state.copy()
+        for i in range(4):  # observations are the level env's for the same map and cell
+            env = singles[level[i]].unwrapped
+            np.testing.assert_array_equal(obs[i], env._observe(int(state[i])))
+        actions = rng.integers(0, 4, size=64)
+        obs, reward, terminated, truncated, info = vec.step(actions)
+        reached = np.where(terminated | truncated,
+                           [np.argmax(o[-16:]) if o is not None else -1
+                            for o in info.get("final_obs", [None] * 64)],
+                           np.argmax(obs[:, -16:], axis=1))
+        for i in range(64):
+            env = singles[level[i]].unwrapped
+            outcomes = {nxt: (prob, rew, term)
+                        for prob, nxt, rew, term in env.P[int(state[i])][int(actions[i])]}
+            assert reached[i] in outcomes  # a successor the table allows, with its reward
+            prob, rew, term = outcomes[reached[i]]
+            assert prob > 0 and reward[i] == rew and terminated[i] == term
+    if not slippery:
+        # deterministic maps: every env moved exactly as the table says
+        assert all(len(v) == 1 for env in singles for row in env.unwrapped.P.values()
+                   for v in row.values())
