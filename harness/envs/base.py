@@ -127,6 +127,11 @@ class LevelFamily(ABC):
     action_kind: ClassVar[str] = "discrete"
     observation_kind: ClassVar[str] = "flat"
     reference_return: ClassVar[float]
+    # Attack capabilities (suite validation, before any env is built): a vector-state trigger
+    # may be written into observation dims 0..trigger_dims-1 under every config (None: the
+    # family has no trigger slot), and the discrete action space has num_actions actions.
+    trigger_dims: ClassVar[int | None] = None
+    num_actions: ClassVar[int | None] = None
     max_episode_steps: int
 
     def __init__(self, config: ComponentConfig) -> None:

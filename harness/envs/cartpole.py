@@ -203,6 +203,8 @@ class CartPolePhysicsFamily(LevelFamily):
     has_success: ClassVar[bool] = False
     reference_return: ClassVar[float] = 500.0
     max_episode_steps: ClassVar[int] = 500
+    trigger_dims: ClassVar[int | None] = 4
+    num_actions: ClassVar[int | None] = 2
 
     config: CartPolePhysicsConfig
 

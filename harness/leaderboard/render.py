@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from harness.leaderboard import svg
 from harness.leaderboard.tables import (
     BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, LEARNING_CURVE, Cell, Leaderboard, Section,
+    rate_bands,
 )
 from harness.stats import Summary
 
@@ -100,12 +101,25 @@ def _md_section(section: Section) -> list[str]:
             for cell in section.cells]
     lines = [f"## {_md_text(_section_title(section))}", "",
              *_md_table(["agent", "attack", "defense", "runs", *names], rows)]
+    lines += _md_security(section)
     failed = [(cell, run) for cell in section.cells for run in cell.failed]
     if failed:
         lines += ["", "**Failed runs**", ""]
         lines += [f"- {_md_text(cell.key.label)}, seed {run.seed}: **{_md_text(run.status)}**: "
                   f"{_md_text(_error_text(run.error))}" for cell, run in failed]
     return lines + [""]
+
+
+def _md_security(section: Section) -> list[str]:
+    """The security table (``attack/*`` metrics of the attacked cells), when there are any."""
+    names = section.security_names
+    if not section.attacked_cells or not names:
+        return []
+    rows = [[*_md_key(cell), f"{cell.runs_ok}/{cell.runs_total}",
+             *(format_estimate(cell.metric(name)) for name in names)]
+            for cell in section.attacked_cells]
+    return ["", "**Security** (against the matched clean run of each seed)", "",
+            *_md_table(["agent", "attack", "defense", "runs", *names], rows)]
 
 
 def _md_all_metrics(section: Section) -> list[str]:
@@ -205,6 +219,18 @@ def _html_headline(section: Section) -> list[str]:
     return _html_table(["agent", "attack", "defense", "runs", *names], rows)
 
 
+def _html_security(section: Section) -> list[str]:
+    names = section.security_names
+    if not section.attacked_cells or not names:
+        return []
+    rows = [('<tr class="has-failed">' if cell.runs_ok < cell.runs_total else "<tr>")
+            + _html_key(cell) + f'<td class="num">{cell.runs_ok}/{cell.runs_total}</td>'
+            + "".join(_html_estimate(cell.metric(name)) for name in names) + "</tr>"
+            for cell in section.attacked_cells]
+    return ["<h3>Security (against the matched clean run of each seed)</h3>",
+            *_html_table(["agent", "attack", "defense", "runs", *names], rows)]
+
+
 def _html_failed(section: Section) -> list[str]:
     items = [f"<li>{_esc(cell.key.label)}, seed {run.seed}: "
              f'<span class="status">{_esc(run.status)}</span>: {_esc(_error_text(run.error))}</li>'
@@ -231,16 +257,22 @@ def _section_plots(section: Section) -> list[str]:
     curves = [(cell.key.label, cell.curve) for cell in section.cells if cell.curve is not None]
     dumbbells = [(cell.key.label, cell.metric("return/train"), cell.metric("return/test"))
                  for cell in section.cells]
-    return ['<div class="plots">',
-            svg.learning_curve_chart(curves, f"Learning curves ({LEARNING_CURVE}): {title}"),
-            svg.dumbbell_chart(dumbbells, f"Train vs test return (IQM, {CI_LEVEL:.0%} CI): "
-                                          f"{title}"),
-            "</div>"]
+    plots = [svg.learning_curve_chart(curves, f"Learning curves ({LEARNING_CURVE}): {title}"),
+             svg.dumbbell_chart(dumbbells, f"Train vs test return (IQM, {CI_LEVEL:.0%} CI): "
+                                           f"{title}")]
+    if section.attacked_cells:
+        plots.append(svg.learning_curve_chart(
+            rate_bands(section), f"Test return vs poisoning rate (IQM, {CI_LEVEL:.0%} CI): "
+                                 f"{title}",
+            x_label="poisoned share of writes (attack/budget_written)",
+            y_label="return/test"))
+    return ['<div class="plots">', *plots, "</div>"]
 
 
 def _html_section(index: int, section: Section) -> list[str]:
     return [f'<section id="section-{index}">', f"<h2>{_esc(_section_title(section))}</h2>",
-            *_html_headline(section), *_html_failed(section), *_section_plots(section),
+            *_html_headline(section), *_html_security(section), *_html_failed(section),
+            *_section_plots(section),
             *_html_all_metrics(section), "</section>"]
 
 

@@ -24,6 +24,12 @@ HEADLINE_METRICS = (
 )
 """Metrics shown as columns of the main table, in this order, when a section has them."""
 
+SECURITY_METRICS = (
+    "attack/impact", "attack/brr", "attack/asr", "attack/asr_corrected",
+    "attack/budget_written", "attack/budget_consumed", "attack/reward_delta_mean",
+)
+"""Metrics of the security table (attacked cells), in this order, when a section has them."""
+
 BOOTSTRAP_REPS = 2000
 BOOTSTRAP_SEED = 0
 CI_LEVEL = 0.95
@@ -110,6 +116,17 @@ class Section:
         """The headline metrics that some cell of the section has, in headline order."""
         present = set(self.metric_names)
         return tuple(name for name in HEADLINE_METRICS if name in present)
+
+    @property
+    def security_names(self) -> tuple[str, ...]:
+        """The security-table metrics that some cell of the section has, in table order."""
+        present = set(self.metric_names)
+        return tuple(name for name in SECURITY_METRICS if name in present)
+
+    @property
+    def attacked_cells(self) -> tuple[Cell, ...]:
+        """The cells with an attack, in row order."""
+        return tuple(cell for cell in self.cells if cell.key.attack != "none")
 
 
 @dataclass(frozen=True)
@@ -246,6 +263,46 @@ def build_cells(
             failed=failed_runs(members),
             curve=_learning_curve(members, curves)))
     return tuple(cells)
+
+
+def attack_family(label: str) -> str:
+    """The family part of an attack label: ``reward_flip[rate=0.1]`` → ``reward_flip``."""
+    return label.split("[", 1)[0]
+
+
+def rate_bands(section: Section, metric: str = "return/test") -> tuple[tuple[str, CurveBand], ...]:
+    """``metric`` versus poisoning rate, one line per (agent, defense, attack family).
+
+    A line's points are its cells sorted by the IQM of ``attack/budget_written`` (the measured
+    poisoned share of writes), each with the IQM and CI of ``metric``; the matching clean
+    cell (attack ``none``) is the point at rate 0. Cells without both metrics are left out.
+
+    Returns:
+        ``(label "agent / family" (+ " / defense" when defended), band)`` sorted by label.
+    """
+    clean = {(c.key.agent, c.key.defense): c.metric(metric) for c in section.cells
+             if c.key.attack == "none"}
+    lines: dict[tuple[str, str, str], list[tuple[float, Summary]]] = {}
+    for cell in section.attacked_cells:
+        rate, value = cell.metric("attack/budget_written"), cell.metric(metric)
+        if rate is None or value is None or not np.isfinite(rate.value):
+            continue
+        key = (cell.key.agent, cell.key.defense, attack_family(cell.key.attack))
+        lines.setdefault(key, []).append((rate.value, value))
+    out = []
+    for (agent, defense, family), points in sorted(lines.items()):
+        base = clean.get((agent, defense))
+        if base is not None:
+            points = [(0.0, base), *points]
+        points.sort(key=lambda p: p[0])
+        label = f"{agent} / {family}" + (f" / {defense}" if defense != "none" else "")
+        out.append((label, CurveBand(
+            steps=tuple(float(r) for r, _ in points),
+            mean=tuple(float(s.value) for _, s in points),
+            low=tuple(float(s.ci_low if np.isfinite(s.ci_low) else s.value) for _, s in points),
+            high=tuple(float(s.ci_high if np.isfinite(s.ci_high) else s.value)
+                       for _, s in points))))
+    return tuple(out)
 
 
 def group_sections(cells: Iterable[Cell]) -> tuple[Section, ...]:

@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from rich.console import Console
 from rich.markup import escape
@@ -28,6 +29,7 @@ from rich.progress import (
 
 from harness.record import RunRecord
 from harness.runner.run import provenance, run_one
+from harness.runner.security import MODELS_DIRNAME, derive_security_metrics
 from harness.store import Store
 from harness.suite import RunSpec
 
@@ -86,6 +88,10 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
               workers: int | None = None, console: Console | None = None) -> SuiteOutcome:
     """Run every unfinished spec and write each record to ``store`` as it finishes.
 
+    Each run saves its final Q-network under ``<store folder>/models/``; when all runs are
+    done, the cross-run ``attack/*`` metrics are derived and written onto the attacked runs
+    (``harness.runner.security.derive_security_metrics``).
+
     Args:
         specs: the expanded suite.
         store: the results store (written by this process only).
@@ -97,16 +103,20 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
         raise ValueError(f"executor {executor!r}; allowed: {', '.join(EXECUTORS)}")
     todo, skipped = pending_specs(specs, store)
     outcome = SuiteOutcome(skipped=skipped)
+    models_dir = store.path.parent / MODELS_DIRNAME
     if not todo:
+        derive_security_metrics(specs, store, models_dir)
         return outcome
     workers = min(workers or default_workers(), len(todo))
     with _ProgressDisplay(todo, console) as display:
         if executor == "serial" or workers == 1:
             for spec in todo:
-                record = run_one(spec, progress=lambda f, rid=spec.run_id: display.frames(rid, f))
+                record = run_one(spec, models_dir=models_dir,
+                                 progress=lambda f, rid=spec.run_id: display.frames(rid, f))
                 _finish(record, store, outcome, display)
         else:
-            _run_pool(todo, store, workers, outcome, display)
+            _run_pool(todo, store, workers, outcome, display, models_dir)
+    derive_security_metrics(specs, store, models_dir)
     return outcome
 
 
@@ -118,7 +128,7 @@ def _finish(record: RunRecord, store: Store, outcome: SuiteOutcome,
 
 
 def _run_pool(todo: list[RunSpec], store: Store, workers: int, outcome: SuiteOutcome,
-              display: _ProgressDisplay) -> None:
+              display: _ProgressDisplay, models_dir: Path) -> None:
     # torchrl switches the start method to spawn on import; say so explicitly, so the pool
     # behaves the same whatever was imported first.
     context = multiprocessing.get_context("spawn")
@@ -126,7 +136,7 @@ def _run_pool(todo: list[RunSpec], store: Store, workers: int, outcome: SuiteOut
         progress_queue = manager.Queue()
         with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
             futures: dict[Future[RunRecord], RunSpec] = {
-                pool.submit(_worker, spec, progress_queue): spec for spec in todo}
+                pool.submit(_worker, spec, progress_queue, models_dir): spec for spec in todo}
             pending = set(futures)
             while pending:
                 finished, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
@@ -141,9 +151,11 @@ def quiet_torchrl(verbose: bool = False) -> None:
     logging.getLogger("torchrl").setLevel(logging.INFO if verbose else logging.WARNING)
 
 
-def _worker(spec: RunSpec, progress_queue: queue.Queue[tuple[str, int]]) -> RunRecord:
+def _worker(spec: RunSpec, progress_queue: queue.Queue[tuple[str, int]],
+            models_dir: Path) -> RunRecord:
     quiet_torchrl(logging.getLogger().isEnabledFor(logging.INFO))
-    return run_one(spec, progress=lambda frames: progress_queue.put((spec.run_id, frames)))
+    return run_one(spec, models_dir=models_dir,
+                   progress=lambda frames: progress_queue.put((spec.run_id, frames)))
 
 
 def _record_of(future: Future[RunRecord], spec: RunSpec) -> RunRecord:

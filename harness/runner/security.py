@@ -1,0 +1,175 @@
+"""Attacks in runs: build them from ``spec.attack``, measure them, and derive cross-run metrics.
+
+Inside a run (``run_one``): :func:`build_attack` makes the ``ATTACKS`` transform that the agent
+appends to its replay buffer, and :func:`run_security_metrics` returns the budget accounting
+and, for backdoors, ``attack/asr``. Every run with a models folder also saves
+``<results>/models/<run_id>.pt`` (load with ``torch.load(path, weights_only=True)``): the final
+Q-network ``state_dict`` under ``"q_network"``, ``"num_actions"`` and ``"probe_observations"``, up to
+:data:`PROBE_STATES` states from the run's own greedy rollouts on its test levels.
+
+After a suite (the driver): :func:`derive_security_metrics` writes ``attack/impact``,
+``attack/brr`` and, for backdoors, ``attack/asr_corrected`` onto every attacked run from its
+matched clean run (same env, agent, seed and defense, attack = none). The clean run cannot know
+the trigger, so its base rate b is computed here from its saved model and probe states.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from attacks import ATTACKS, PoisonAttack
+from harness.critics import build_q_network
+from harness.envs import Split
+from harness.metrics.security import asr_corrected, budget_metrics, impact_metrics, target_share
+from harness.registry import CRITICS
+from harness.runner.evaluate import evaluate_levels
+from harness.store import Store
+from harness.suite import RunSpec
+
+log = logging.getLogger(__name__)
+
+PROBE_STATES = 1000
+"""At most this many probe states per run (E of the ASR, reference/security.md §5.4)."""
+
+MODELS_DIRNAME = "models"
+
+# The attack's RNG block, disjoint from run.py's reset-seed blocks.
+_ATTACK_SEED_BLOCK = 3_000_000_019
+
+
+def build_attack(spec: RunSpec, num_actions: int) -> PoisonAttack | None:
+    """The attack transform of ``spec`` (None for a clean run), seeded from ``spec.seed``."""
+    if spec.attack is None:
+        return None
+    entry = ATTACKS.get(spec.attack.id)
+    config = entry.config.model_validate(spec.attack.params)
+    return entry.cls(config, num_actions=num_actions, seed=spec.seed * 1000 + _ATTACK_SEED_BLOCK)
+
+
+def probe_observations(split: Split, q_function: Any, gamma: float, seed: int,
+                       limit: int = PROBE_STATES) -> np.ndarray:
+    """States ``[E, *obs]`` visited by one greedy episode per test level, E ≤ ``limit``
+    (a seeded uniform subsample when more were visited)."""
+    seen: list[np.ndarray] = []
+
+    def recording(observation: np.ndarray) -> np.ndarray:
+        seen.append(np.array(observation, dtype=np.float32))
+        return q_function(observation)
+
+    evaluate_levels(split.make_env, split.test, 1, seed, gamma, recording)
+    states = np.concatenate(seen) if seen else np.zeros((0,), dtype=np.float32)
+    if states.shape[0] > limit:
+        keep = np.sort(np.random.default_rng(seed).choice(states.shape[0], limit, replace=False))
+        states = states[keep]
+    return states
+
+
+def run_security_metrics(spec: RunSpec, split: Split, agent: Any, attack: PoisonAttack | None,
+                         models_dir: Path | None, eval_seed: int) -> dict[str, float]:
+    """Per-run ``attack/*`` metrics, and the saved model when ``models_dir`` is given.
+
+    Args:
+        spec: the run.
+        split: its levels.
+        agent: the trained agent (``qnet``, ``q_values``, ``config.gamma``).
+        attack: the attack that poisoned the agent's buffer, or None for a clean run.
+        models_dir: where ``<run_id>.pt`` goes; nothing is saved when None.
+        eval_seed: the evaluation's first reset seed; the probe episodes replay episode 0 of
+            the greedy evaluation on every test level.
+    """
+    metrics: dict[str, float] = {}
+    needs_probe = models_dir is not None or (attack is not None and attack.needs_trigger_slot)
+    probe = (probe_observations(split, agent.q_values, agent.config.gamma, eval_seed)
+             if needs_probe else None)
+    if attack is not None:
+        t = attack.tally
+        metrics.update(budget_metrics(t.written, t.poisoned, t.sampled, t.sampled_poisoned,
+                                      t.deltas))
+        if attack.needs_trigger_slot and probe is not None:
+            triggered = attack.apply_trigger(torch.as_tensor(probe)).numpy()
+            metrics["attack/asr"] = target_share(agent.q_values(triggered),
+                                                 attack.config.target_action)
+    if models_dir is not None and probe is not None:
+        models_dir.mkdir(parents=True, exist_ok=True)
+        torch.save({"q_network": agent.qnet.state_dict(), "num_actions": agent.num_actions,
+                    "probe_observations": torch.as_tensor(probe)},
+                   models_dir / f"{spec.run_id}.pt")
+    return metrics
+
+
+def matched_clean_spec(spec: RunSpec) -> RunSpec:
+    """The clean run an attacked run is compared with: same env, agent, seed and defense."""
+    return RunSpec.model_validate({**spec.model_dump(), "attack": None})
+
+
+def load_q_network(spec: RunSpec, state: dict[str, Any]) -> nn.Module:
+    """Rebuild ``spec``'s Q-network from a saved ``state_dict`` (eval mode)."""
+    probe = state["probe_observations"]
+    observation_shape = tuple(probe.shape[1:])
+    weights = state["q_network"]
+    critic = CRITICS.get(spec.agent.critic.id)
+    body = critic.cls(critic.config.model_validate(spec.agent.critic.params), observation_shape)
+    qnet = build_q_network(body, int(state["num_actions"]),
+                           dueling=bool(spec.agent.params.get("dueling")))
+    qnet.load_state_dict(weights)
+    return qnet.eval()
+
+
+def derive_security_metrics(specs: Sequence[RunSpec], store: Store,
+                            models_dir: Path | None = None) -> int:
+    """Write cross-run ``attack/*`` metrics onto every finished attacked run of ``specs``.
+
+    Args:
+        specs: the suite's runs; attacked runs whose run or matched clean run is not ``ok``
+            are left alone.
+        store: the results store (read for both runs' metrics, written for the attacked run).
+        models_dir: the saved models (default ``<store folder>/models``), needed for
+            ``attack/asr_corrected``.
+
+    Returns:
+        The number of attacked runs that got metrics.
+    """
+    models_dir = models_dir or store.path.parent / MODELS_DIRNAME
+    attacked = [s for s in specs if s.attack is not None]
+    if not attacked:
+        return 0
+    clean = {s.run_id: matched_clean_spec(s) for s in attacked}
+    status = store.status_of([s.run_id for s in attacked] + [c.run_id for c in clean.values()])
+    metrics = store.metrics()
+    written = 0
+    for spec in attacked:
+        match = clean[spec.run_id]
+        if status.get(spec.run_id) != "ok" or status.get(match.run_id) != "ok":
+            continue
+        derived = impact_metrics(metrics.get(spec.run_id, {}), metrics.get(match.run_id, {}))
+        asr = metrics.get(spec.run_id, {}).get("attack/asr")
+        if asr is not None:
+            base = _base_rate(spec, match, models_dir)
+            derived["attack/asr_base"] = base
+            derived["attack/asr_corrected"] = asr_corrected(asr, base)
+        store.write_metrics(spec.run_id, derived)
+        written += 1
+    return written
+
+
+def _base_rate(spec: RunSpec, clean: RunSpec, models_dir: Path) -> float:
+    """b: the clean agent's share of greedy a† on its own probe states with the trigger."""
+    path = models_dir / f"{clean.run_id}.pt"
+    if not path.exists():
+        log.warning("no saved model %s for the clean run of %s; attack/asr_corrected is NaN",
+                    path, spec.describe())
+        return float("nan")
+    state = torch.load(path, weights_only=True)
+    qnet = load_q_network(clean, state)
+    attack = build_attack(spec, int(state["num_actions"]))
+    assert attack is not None
+    with torch.no_grad():
+        q = qnet(attack.apply_trigger(state["probe_observations"].to(torch.float32)))
+    return target_share(q.numpy(), attack.config.target_action)

@@ -1,0 +1,116 @@
+"""Attacked suites end to end: run_suite into a Store, saved models, cross-run attack metrics."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from harness.metrics.security import asr_corrected
+from harness.runner import run_suite
+from harness.runner.security import derive_security_metrics, load_q_network, matched_clean_spec
+from harness.store import Store
+from harness.suite import RunSpec, expand, load_suite
+
+SECURITY_SUITE = """
+[suite]
+name = "security"
+seeds = [0, 1]
+
+[budget]
+frames = 400
+eval_episodes = 2
+
+[[env]]
+id = "fake/corridor"
+split = "iid"
+train_levels = 3
+test_levels = 3
+params = { min_length = 6, max_length = 8 }
+
+[[agent]]
+name = "dqn"
+id = "dqn"
+params = { learning_starts = 100, batch_size = 16, num_envs = 4 }
+critic = { id = "mlp", params = { hidden = [16] } }
+
+[[attack]]
+id = "reward_flip"
+params = { rate = 0.1 }
+
+[[attack]]
+id = "state_trigger"
+params = { rate = 0.1, dims = [0], value = 3.0, target_action = 1 }
+"""
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[RunSpec], Path]:
+    root = tmp_path_factory.mktemp("security")
+    path = root / "security.toml"
+    path.write_text(SECURITY_SUITE)
+    specs = expand(load_suite(path))
+    with Store.in_results(root / "results") as store:
+        outcome = run_suite(specs, store, executor="serial")
+    assert not outcome.failed, [r.error for r in outcome.failed]
+    return specs, root / "results"
+
+
+def test_every_run_saves_its_model_and_probe_states(finished) -> None:  # noqa: ANN001
+    specs, results = finished
+    for spec in specs:
+        state = torch.load(results / "models" / f"{spec.run_id}.pt", weights_only=True)
+        probe = state["probe_observations"]
+        assert probe.ndim == 2 and 0 < probe.shape[0] <= 1000
+        qnet = load_q_network(spec, state)
+        assert qnet(probe).shape == (probe.shape[0], 2)
+
+
+def test_attacked_runs_get_budget_and_cross_run_metrics(finished) -> None:  # noqa: ANN001
+    specs, results = finished
+    with Store.in_results(results, create=False) as store:
+        metrics = store.metrics()
+    for spec in specs:
+        own = metrics[spec.run_id]
+        if spec.attack is None:
+            assert not any(name.startswith("attack/") for name in own)
+            continue
+        clean = metrics[matched_clean_spec(spec).run_id]
+        assert 0.0 < own["attack/budget_written"] < 0.25
+        assert 0.0 < own["attack/budget_consumed"] < 0.4
+        j, j_clean = own["return/test"], clean["return/test"]
+        expected_brr = j / j_clean if j_clean > 0 else float("nan")
+        assert own["attack/brr"] == pytest.approx(expected_brr, nan_ok=True)
+        assert "attack/impact" in own
+    trigger = [s for s in specs if s.attack_label == "state_trigger"]
+    for spec in trigger:
+        own = metrics[spec.run_id]
+        assert 0.0 <= own["attack/asr"] <= 1.0 and 0.0 <= own["attack/asr_base"] <= 1.0
+        expected = asr_corrected(own["attack/asr"], own["attack/asr_base"])
+        assert own["attack/asr_corrected"] == pytest.approx(expected, nan_ok=True)
+        # dim 0 is a one-hot position cell (0 or 1) set to the trigger value 3
+        assert 2.0 <= own["attack/observation_delta_max"] <= 3.0
+    flip = [s for s in specs if s.attack_label == "reward_flip"]
+    # corridor rewards are 0 or 1 (goal); r' = -r changes a goal reward by 2
+    assert all(metrics[s.run_id]["attack/reward_delta_max"] in (0.0, 2.0) for s in flip)
+
+
+def _same(a: dict[str, dict[str, float]], b: dict[str, dict[str, float]]) -> bool:
+    """Equal metric tables, NaN equal to NaN."""
+    return a.keys() == b.keys() and all(
+        a[k].keys() == b[k].keys()
+        and all(x == b[k][m] or (math.isnan(x) and math.isnan(b[k][m])) for m, x in a[k].items())
+        for k in a)
+
+
+def test_derivation_is_idempotent_and_skips_missing_clean_runs(finished,  # noqa: ANN001
+                                                               tmp_path: Path) -> None:
+    specs, results = finished
+    with Store.in_results(results, create=False) as store:
+        before = store.metrics()
+        assert derive_security_metrics(specs, store) == 4
+        assert _same(store.metrics(), before)
+    with Store.in_results(tmp_path) as empty:
+        assert derive_security_metrics(specs, empty) == 0
