@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, ClassVar, Literal
 
@@ -28,12 +28,13 @@ from torchrl.data import (
     TensorDictPrioritizedReplayBuffer,
     TensorDictReplayBuffer,
 )
-from torchrl.envs.transforms import MultiStepTransform
+from torchrl.envs.transforms import MultiStepTransform, Transform
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
 from harness.critics import build_q_network
 from harness.registry import AGENTS, ComponentConfig
+from harness.regularizers import Regularizer, RegularizerStack, check_regularizers
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +84,7 @@ class TrainStats:
     frames: int = 0
     updates: int = 0
     train_s: float = 0.0
+    regularizer_s: float = 0.0
     episode_returns: list[float] = field(default_factory=list)
     curves: list[tuple[int, str, float]] = field(default_factory=list)
 
@@ -95,24 +97,28 @@ class DQNAgent:
     """DQN with double, dueling, n-step and prioritized-replay options (TorchRL parts)."""
 
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete"})
+    # the suite validator's hook: regularizers that cannot apply to the critic are ConfigErrors
+    check_components = staticmethod(check_regularizers)
 
     def __init__(self, config: DQNConfig, body: nn.Module, observation_shape: tuple[int, ...],
-                 num_actions: int, *, total_frames: int, seed: int) -> None:
+                 num_actions: int, *, total_frames: int, seed: int,
+                 regularizers: Sequence[Regularizer] = ()) -> None:
         self.config = config
         self.num_actions = num_actions
         self.observation_shape = observation_shape
         self.total_frames = total_frames
         self._rng = np.random.default_rng(seed)
-        self.qnet = build_q_network(body, num_actions, dueling=config.dueling)
+        self.regularizers = RegularizerStack(regularizers, seed)
+        self.qnet = build_q_network(self.regularizers.modify_body(body), num_actions,
+                                    dueling=config.dueling)
         spec = Categorical(num_actions)
         self.actor = QValueActor(self.qnet, in_keys=["observation"], spec=spec)
         self.loss = DQNLoss(self.actor, loss_function=config.loss, delay_value=True,
                             double_dqn=config.double, action_space=spec)
         self.loss.make_value_estimator(gamma=config.gamma)
-        # fused Adam: one kernel for all parameters, ~0.1 ms less per update on CPU than the
-        # per-tensor loop (measured, bench/); same maths.
-        self.optimizer = torch.optim.Adam(self.loss.value_network_params.values(True, True),
-                                          lr=config.lr, fused=True)
+        # fused Adam (fused AdamW with decoupled weight decay): see RegularizerStack
+        self.optimizer = self.regularizers.build_optimizer(
+            self.loss.value_network_params.values(True, True), config.lr)
         interval = max(1, config.target_update_frames // config.train_every_frames)
         self.target_updater = (HardUpdate(self.loss, value_network_update_interval=interval)
                                if config.tau == 1.0 else SoftUpdate(self.loss, tau=config.tau))
@@ -133,6 +139,15 @@ class DQNAgent:
                 alpha=self.config.priority_alpha, beta=self.config.priority_beta,
                 storage=storage, batch_size=self.config.batch_size, priority_key="td_error")
         return TensorDictReplayBuffer(storage=storage, batch_size=self.config.batch_size)
+
+    def attach_attack(self, attack: Transform) -> None:
+        """Poison every buffer write with ``attack``, a TorchRL ``Transform`` whose ``inv``
+        runs in ``ReplayBuffer.extend`` (``attacks.base.PoisonAttack``). The attacker's
+        surrogate Q is this agent's online network, read without gradients."""
+        bind = getattr(attack, "bind", None)
+        if bind is not None:
+            bind(self.qnet, self.config.gamma)
+        self.buffer.append_transform(attack)
 
     # -- acting ------------------------------------------------------------------------------
 
@@ -174,10 +189,10 @@ class DQNAgent:
         self.buffer.extend(transitions.reshape(-1))
 
     def update(self) -> float:
-        """One gradient step on a sampled batch; returns the loss value."""
+        """One gradient step on a sampled batch; returns the loss value (regularizer terms in)."""
         c = self.config
-        sample = self.buffer.sample()
-        loss = self.loss(sample)["loss"]
+        sample = self.regularizers.transform_batch(self.buffer.sample())
+        loss = self.regularizers.add_loss_terms(self.loss(sample)["loss"], self.qnet)
         value = float(loss.detach())
         if not math.isfinite(value):
             raise DivergedError(f"DQN loss became {value} after {self.updates_done} updates")
@@ -249,6 +264,7 @@ class DQNAgent:
                 self._anneal_beta(frames)
                 for _ in range(max(0, due)):
                     window_losses.append(self.update())
+            self.regularizers.on_frames(self, frames)
             if frames >= next_curve or frames >= self.total_frames:
                 _append_curve(stats.curves, frames, window_returns, window_losses,
                               self.epsilon(frames))
@@ -259,6 +275,7 @@ class DQNAgent:
         stats.frames = frames
         stats.updates = self.updates_done
         stats.train_s = time.perf_counter() - start
+        stats.regularizer_s = self.regularizers.seconds
         return stats
 
     @torch.no_grad()

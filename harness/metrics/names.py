@@ -8,12 +8,19 @@ GENERALIZATION_METRICS = (
     "return/train", "return/test", "gap", "gap/normalized", "return/test/cvar10",
     "success/train", "success/test", "return/random/train", "return/random/test",
 )
+ATTACK_FIELDS = ("reward", "observation", "next_observation", "action", "terminated")
+"""Fields with per-field poisoning magnitudes ``attack/<field>_delta_mean|delta_max|changed``."""
 SECURITY_METRICS = (
     "attack/impact", "attack/brr", "attack/asr", "attack/asr_corrected",
     "attack/budget_written", "attack/budget_consumed", "defense/cpr", "defense/recovery",
+    # budget accounting and per-field magnitudes (harness/metrics/security.py)
+    "attack/budget_amplification", "attack/asr_base",
+    *(f"attack/{field}_{kind}"
+      for field in ATTACK_FIELDS
+      for kind in ("delta_mean", "delta_max", "changed")),
 )
 COST_METRICS = ("q/overestimation", "td/clean", "cost/wall_s", "cost/frames_per_s", "cost/train_s",
-                "cost/eval_s")
+                "cost/eval_s", "cost/regularizer_s")
 DETECTOR_METRICS = ("auroc", "auprc", "tpr@1%fpr", "tpr@0.1%fpr", "pcr", "delay_frames")
 
 KNOWN_METRICS = GENERALIZATION_METRICS + SECURITY_METRICS + COST_METRICS

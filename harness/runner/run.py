@@ -9,6 +9,7 @@ import time
 import traceback
 from collections.abc import Callable
 from datetime import datetime, timezone
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -20,6 +21,7 @@ from harness.metrics.generalization import generalization_metrics, overestimatio
 from harness.record import RunRecord
 from harness.registry import AGENTS, CRITICS, load_builtin_components
 from harness.runner.evaluate import evaluate_levels
+from harness.runner.security import build_attack, run_security_metrics
 from harness.suite import RunSpec, package_versions
 
 log = logging.getLogger(__name__)
@@ -32,7 +34,8 @@ _RANDOM_SEED_BLOCK = 2_000_000_011
 ProgressFn = Callable[[int], None]
 
 
-def run_one(spec: RunSpec, progress: ProgressFn | None = None) -> RunRecord:
+def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
+            models_dir: Path | None = None) -> RunRecord:
     """Train and evaluate one run; never raises for a failure inside the run.
 
     Every RNG (python, numpy, torch, the envs) is seeded from ``spec.seed``, and torch runs
@@ -41,6 +44,8 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None) -> RunRecord:
     Args:
         spec: the fully resolved run.
         progress: called with the number of frames collected so far.
+        models_dir: where to save the final Q-network and probe states as ``<run_id>.pt``
+            (``harness.runner.security``); nothing is saved when None.
 
     Returns:
         A record with status ``ok``, ``failed`` (an exception, its text in ``error``) or
@@ -51,7 +56,7 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None) -> RunRecord:
     metrics: dict[str, float] = {}
     curves: list[tuple[int, str, float]] = []
     try:
-        metrics, curves = _train_and_evaluate(spec, progress)
+        metrics, curves = _train_and_evaluate(spec, progress, models_dir)
     except DivergedError as exc:
         status, error = "diverged", str(exc)
     except Exception as exc:  # noqa: BLE001 - a crash in one run must not lose the others
@@ -71,7 +76,7 @@ def provenance() -> dict[str, object]:
             "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
 
 
-def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None
+def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: Path | None
                         ) -> tuple[dict[str, float], list[tuple[int, str, float]]]:
     load_builtin_components()
     wall_start = time.perf_counter()
@@ -79,6 +84,9 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels, spec.env.test_levels,
                         seed=spec.env.level_seed, **spec.env.params)
     agent = _build_agent(spec, split)
+    attack = build_attack(spec, agent.num_actions)
+    if attack is not None:
+        agent.attach_attack(attack)
     envs = _training_envs(split, agent.config.num_envs)
     try:
         stats = agent.train(envs, seed=spec.seed * 1000 + _TRAIN_SEED_BLOCK, progress=progress)
@@ -86,10 +94,13 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None
         envs.close()
     eval_start = time.perf_counter()
     metrics = _evaluate(spec, split, agent)
+    metrics.update(run_security_metrics(spec, split, agent, attack, models_dir,
+                                        eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK))
     residuals = agent.td_residuals()
     metrics.update({
         "td/clean": float(np.mean(residuals)) if residuals.size else float("nan"),
         "cost/train_s": stats.train_s,
+        "cost/regularizer_s": stats.regularizer_s,
         "cost/eval_s": time.perf_counter() - eval_start,
         "cost/frames_per_s": stats.frames / stats.train_s if stats.train_s > 0 else float("nan"),
         "cost/wall_s": time.perf_counter() - wall_start,
@@ -107,8 +118,11 @@ def _build_agent(spec: RunSpec, split: Split):  # noqa: ANN202 - any registered 
                             observation_shape)
     agent_entry = AGENTS.get(spec.agent.id)
     config = agent_entry.config.model_validate(spec.agent.params)
+    from harness.regularizers import build_regularizers  # REGULARIZERS lookups
+
     return agent_entry.cls(config, body, observation_shape, num_actions,
-                           total_frames=spec.budget.frames, seed=spec.seed)
+                           total_frames=spec.budget.frames, seed=spec.seed,
+                           regularizers=build_regularizers(spec.agent.regularizers))
 
 
 def _training_envs(split: Split, num_envs: int) -> gym.vector.VectorEnv:
