@@ -38,6 +38,7 @@ from reference_dqn import AdamKind, run_reference_dqn
 from harness.agents import DQNConfig
 from harness.critics import MLPCriticConfig
 from harness.runner import run_one
+from harness.runner.executors import quiet_torchrl
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -152,6 +153,7 @@ def render_table(summary: dict[str, dict[str, float]], ratios: dict[str, float],
 
 def main() -> None:
     """CLI: run the repeats, print the table, optionally write JSON."""
+    quiet_torchrl()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=int, default=50_000, help="frame budget (default 50000)")
     parser.add_argument("--repeats", type=int, default=3, help="runs of each loop (default 3)")

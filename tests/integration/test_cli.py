@@ -304,7 +304,7 @@ def test_the_smoke_suite_runs_end_to_end(tmp_path: Path, capsys) -> None:  # noq
     con.close()
     assert [r for r in rows if r[2] != "ok"] == []
     assert code == 0, err
-    assert len(rows) == 3 * 2  # 3 envs x 2 agents x 1 seed
+    assert len(rows) == 3 * 2 * 9  # 3 envs x 2 agents x (none + 8 attack families) x 1 seed
     assert {r[0] for r in rows} == {"gymnasium/cartpole-physics", "gymnasium/frozenlake-maps",
                                     "fake/corridor"}
     for name in LEADERBOARD_FILES:
