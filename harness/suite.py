@@ -118,13 +118,21 @@ class EnvEntry(_Strict):
         return self.train_levels if isinstance(self.train_levels, list) else [self.train_levels]
 
 
+class CriticRef(ComponentRef):
+    """``critic = { id = "...", params = {...}, match_params_of = "mlp" }``."""
+
+    # Scale this critic's widths so that its Q-network has about as many parameters as the
+    # named critic's with its defaults (parameter-matched architecture comparisons).
+    match_params_of: str | None = None
+
+
 class AgentEntry(_Strict):
     """``[[agent]]``: a labelled agent with its critic and regularizers."""
 
     name: Label
     id: str
     params: dict[str, Any] = Field(default_factory=dict)
-    critic: ComponentRef = Field(default_factory=lambda: ComponentRef(id="mlp"))
+    critic: CriticRef = Field(default_factory=lambda: CriticRef(id="mlp"))
     regularizers: list[ComponentRef] = Field(default_factory=list)
 
 
@@ -199,6 +207,10 @@ class ComponentSpec(_Frozen):
     params: dict[str, Any]
 
 
+class CriticSpec(ComponentSpec):
+    match_params_of: str | None = None
+
+
 class EnvSpec(_Frozen):
     id: str
     label: str
@@ -213,7 +225,7 @@ class AgentSpec(_Frozen):
     id: str
     label: str
     params: dict[str, Any]
-    critic: ComponentSpec
+    critic: CriticSpec
     regularizers: tuple[ComponentSpec, ...] = ()
 
 
@@ -410,7 +422,8 @@ def _resolve_env(env: EnvEntry, path: str) -> list[EnvSpec]:
 def _resolve_agent(agent: AgentEntry, path: str) -> AgentSpec:
     entry = AGENTS.get(agent.id, path=f"{path}.id")
     config = entry.parse(agent.params, path=f"{path}.params")
-    critic = _resolve_component(CRITICS, agent.critic, f"{path}.critic")
+    critic = CriticSpec(**_resolve_component(CRITICS, agent.critic, f"{path}.critic").model_dump(),
+                        match_params_of=_matched_critic(agent.critic, f"{path}.critic"))
     regularizers = tuple(_resolve_component(REGULARIZERS, r, f"{path}.regularizers[{i}]")
                          for i, r in enumerate(agent.regularizers))
     spec = AgentSpec(id=agent.id, label=agent.name, params=config.model_dump(mode="json"),
@@ -419,6 +432,19 @@ def _resolve_agent(agent: AgentEntry, path: str) -> AgentSpec:
     if check is not None:
         check(spec, path)
     return spec
+
+
+def _matched_critic(ref: CriticRef, path: str) -> str | None:
+    """The critic to match in size; the critic itself must be able to scale its widths."""
+    if ref.match_params_of is None:
+        return None
+    CRITICS.get(ref.match_params_of, path=f"{path}.match_params_of")
+    if not hasattr(CRITICS.get(ref.id).cls, "scaled_config"):
+        scalable = [e.name for e in CRITICS if hasattr(e.cls, "scaled_config")]
+        raise ConfigError(f"{path}.id", ref.id,
+                          f"a critic that can scale its widths for match_params_of: "
+                          f"{', '.join(scalable)}")
+    return ref.match_params_of
 
 
 def _check_agent_fits(agent: AgentSpec, envs: list[EnvSpec], path: str) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from torch import nn
 
 from harness.critics.heads import build_q_network, parameter_count
@@ -23,28 +24,28 @@ def build_critic(critic_id: str, params: dict[str, Any], observation_shape: tupl
                  ) -> tuple[nn.Module, dict[str, float]]:
     """The critic body and facts about its size.
 
+    The torch RNG is used exactly as by a direct ``cls(config, observation_shape)``.
+
     Returns:
-        ``(body, info)`` with ``info["critic/parameters"]`` (the Q-network's parameter count),
-        and with ``match_params_of``: ``critic/parameters_target`` and ``critic/width_scale``.
+        ``(body, info)``; with ``match_params_of``, ``info`` holds
+        ``critic/parameters_target`` and ``critic/width_scale``.
     """
     entry = CRITICS.get(critic_id)
     config = entry.config.model_validate(params)
     if match_params_of is None:
-        body = entry.cls(config, observation_shape)
-        return body, {"critic/parameters": float(_q_parameters(body, num_actions, dueling))}
-    target_entry = CRITICS.get(match_params_of)
-    target = target_entry.cls(target_entry.config(), observation_shape)
-    goal = _q_parameters(target, num_actions, dueling)
-    best: tuple[float, float, nn.Module] | None = None
-    for factor in _FACTORS:
-        body = entry.cls(entry.cls.scaled_config(config, factor), observation_shape)
-        miss = abs(_q_parameters(body, num_actions, dueling) - goal)
-        if best is None or miss < best[0]:
-            best = (miss, factor, body)
-    assert best is not None
-    _, factor, body = best
-    return body, {"critic/parameters": float(_q_parameters(body, num_actions, dueling)),
-                  "critic/parameters_target": float(goal), "critic/width_scale": factor}
+        return entry.cls(config, observation_shape), {}
+    # The search builds throw-away networks; keep the caller's torch RNG as it was so that the
+    # chosen body is initialised exactly as if it had been built directly.
+    with torch.random.fork_rng(devices=[]):
+        target_entry = CRITICS.get(match_params_of)
+        goal = _q_parameters(target_entry.cls(target_entry.config(), observation_shape),
+                             num_actions, dueling)
+        misses = [(abs(_q_parameters(entry.cls(entry.cls.scaled_config(config, f),
+                                               observation_shape), num_actions, dueling) - goal), f)
+                  for f in _FACTORS]
+    _, factor = min(misses)
+    body = entry.cls(entry.cls.scaled_config(config, factor), observation_shape)
+    return body, {"critic/parameters_target": float(goal), "critic/width_scale": factor}
 
 
 def scale_widths(widths: list[int], factor: float, multiple: int = 1) -> list[int]:

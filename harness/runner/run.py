@@ -9,6 +9,7 @@ import time
 import traceback
 from collections.abc import Callable
 from datetime import datetime, timezone
+from typing import Any
 from pathlib import Path
 
 import gymnasium as gym
@@ -18,10 +19,12 @@ import torch
 from harness.agents import DivergedError
 from harness.envs import Split, build_split
 from harness.metrics.generalization import generalization_metrics, overestimation
-from harness.record import RunRecord
-from harness.registry import AGENTS, CRITICS, load_builtin_components
+from harness.record import ATTENTION_MEAN, RunRecord
+from harness.critics import parameter_count
+from harness.critics.matching import build_critic
+from harness.registry import AGENTS, load_builtin_components
 from harness.runner.evaluate import evaluate_levels
-from harness.runner.security import build_attack, run_security_metrics
+from harness.runner.security import build_attack, probe_observations, run_security_metrics
 from harness.suite import RunSpec, package_versions
 
 log = logging.getLogger(__name__)
@@ -30,6 +33,9 @@ log = logging.getLogger(__name__)
 _TRAIN_SEED_BLOCK = 0
 _EVAL_SEED_BLOCK = 1_000_000_007
 _RANDOM_SEED_BLOCK = 2_000_000_011
+
+ATTENTION_PROBE_STATES = 256
+"""At most this many probe states for ``attention/mean`` (a fixed, seeded set per run)."""
 
 ProgressFn = Callable[[int], None]
 
@@ -55,8 +61,9 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
     status, error = "ok", None
     metrics: dict[str, float] = {}
     curves: list[tuple[int, str, float]] = []
+    arrays: dict[str, list[Any]] = {}
     try:
-        metrics, curves = _train_and_evaluate(spec, progress, models_dir)
+        metrics, curves, arrays = _train_and_evaluate(spec, progress, models_dir)
     except DivergedError as exc:
         status, error = "diverged", str(exc)
     except Exception as exc:  # noqa: BLE001 - a crash in one run must not lose the others
@@ -67,7 +74,8 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
         attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
         spec_json=spec.canonical_json(), status=status, error=error, started_at=started,
-        finished_at=_now(), provenance=provenance(), metrics=metrics, curves=curves)
+        finished_at=_now(), provenance=provenance(), metrics=metrics, curves=curves,
+        arrays=arrays)
 
 
 def provenance() -> dict[str, object]:
@@ -77,13 +85,14 @@ def provenance() -> dict[str, object]:
 
 
 def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: Path | None
-                        ) -> tuple[dict[str, float], list[tuple[int, str, float]]]:
+                        ) -> tuple[dict[str, float], list[tuple[int, str, float]],
+                                   dict[str, list[Any]]]:
     load_builtin_components()
     wall_start = time.perf_counter()
     _seed_everything(spec.seed)
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels, spec.env.test_levels,
                         seed=spec.env.level_seed, **spec.env.params)
-    agent = _build_agent(spec, split)
+    agent, critic_facts = _build_agent(spec, split)
     attack = build_attack(spec, agent.num_actions)
     if attack is not None:
         agent.attach_attack(attack)
@@ -94,35 +103,41 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
         envs.close()
     eval_start = time.perf_counter()
     metrics = _evaluate(spec, split, agent)
+    arrays = _attention_arrays(split, agent, eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK)
     metrics.update(run_security_metrics(spec, split, agent, attack, models_dir,
                                         eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK))
     residuals = agent.td_residuals()
     metrics.update({
         "td/clean": float(np.mean(residuals)) if residuals.size else float("nan"),
+        **critic_facts,
         "cost/train_s": stats.train_s,
         "cost/regularizer_s": stats.regularizer_s,
         "cost/eval_s": time.perf_counter() - eval_start,
         "cost/frames_per_s": stats.frames / stats.train_s if stats.train_s > 0 else float("nan"),
         "cost/wall_s": time.perf_counter() - wall_start,
     })
-    return metrics, stats.curves
+    return metrics, stats.curves, arrays
 
 
-def _build_agent(spec: RunSpec, split: Split):  # noqa: ANN202 - any registered agent
+def _build_agent(spec: RunSpec, split: Split) -> tuple[Any, dict[str, float]]:
+    """The run's agent and facts about its critic (``critic/*`` metrics)."""
+    from harness.regularizers import build_regularizers  # REGULARIZERS lookups
+
     probe = split.make_env(split.train[0])
     observation_shape = tuple(probe.observation_space.shape)
     num_actions = int(probe.action_space.n)
     probe.close()
-    critic_entry = CRITICS.get(spec.agent.critic.id)
-    body = critic_entry.cls(critic_entry.config.model_validate(spec.agent.critic.params),
-                            observation_shape)
     agent_entry = AGENTS.get(spec.agent.id)
     config = agent_entry.config.model_validate(spec.agent.params)
-    from harness.regularizers import build_regularizers  # REGULARIZERS lookups
-
-    return agent_entry.cls(config, body, observation_shape, num_actions,
-                           total_frames=spec.budget.frames, seed=spec.seed,
-                           regularizers=build_regularizers(spec.agent.regularizers))
+    body, facts = build_critic(spec.agent.critic.id, spec.agent.critic.params, observation_shape,
+                               num_actions, dueling=bool(getattr(config, "dueling", False)),
+                               match_params_of=spec.agent.critic.match_params_of)
+    agent = agent_entry.cls(config, body, observation_shape, num_actions,
+                            total_frames=spec.budget.frames, seed=spec.seed,
+                            regularizers=build_regularizers(spec.agent.regularizers))
+    # the Q-network as trained, regularizer layers (LayerNorm gains) included
+    facts["critic/parameters"] = float(parameter_count(agent.qnet))
+    return agent, facts
 
 
 def _training_envs(split: Split, num_envs: int) -> gym.vector.VectorEnv:
@@ -150,6 +165,26 @@ def _evaluate(spec: RunSpec, split: Split, agent) -> dict[str, float]:  # noqa: 
         np.concatenate([greedy[k].q_start.ravel() for k in ("train", "test")]),
         np.concatenate([greedy[k].discounted.ravel() for k in ("train", "test")]))
     return metrics
+
+
+def _attention_arrays(split: Split, agent: Any, eval_seed: int) -> dict[str, list[Any]]:
+    """``{ATTENTION_MEAN: [heads, rows]}`` when the critic body exposes ``attention_weights``
+    ([B, heads, rows] of its last forward pass), else ``{}``.
+
+    The probe set is :func:`probe_observations`: at most :data:`ATTENTION_PROBE_STATES` states
+    of one greedy episode per test level (episode 0 of the evaluation, a seeded subsample when
+    more were visited); one greedy forward pass over all of them gives the weights.
+    """
+    body = getattr(agent.qnet, "body", None)
+    if not hasattr(type(body), "attention_weights"):
+        return {}
+    states = probe_observations(split, agent.q_values, agent.config.gamma, eval_seed,
+                                limit=ATTENTION_PROBE_STATES)
+    if states.shape[0] == 0:
+        return {}
+    agent.q_values(states)
+    weights = body.attention_weights                                   # [E, heads, rows]
+    return {ATTENTION_MEAN: weights.to(torch.float64).mean(dim=0).tolist()}
 
 
 def _seed_everything(seed: int) -> None:

@@ -375,3 +375,34 @@ def test_training_envs_are_a_same_step_autoreset_vector_env(corridor: Split) -> 
         assert envs.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
     finally:
         envs.close()
+
+
+@pytest.mark.parametrize("entry", CRITIC_ENTRIES)
+def test_critic_can_be_parameter_matched_to_the_mlp(entry) -> None:  # noqa: ANN001
+    """match_params_of: the scaled critic lands within 10% of the target's parameter count."""
+    from harness.critics.matching import build_critic
+
+    shape = OBSERVATION_SHAPES[sorted(entry.cls.observation_kinds)[0]]
+    from harness.critics import build_q_network, parameter_count
+
+    body, facts = build_critic(entry.name, {}, shape, 3, dueling=False, match_params_of="mlp")
+    target = facts["critic/parameters_target"]
+    assert abs(parameter_count(build_q_network(body, 3, dueling=False)) - target) <= 0.1 * target
+    assert facts["critic/width_scale"] > 0
+
+
+def test_parameter_matching_leaves_the_torch_rng_as_a_direct_build_would() -> None:
+    from harness.critics.matching import build_critic
+
+    torch.manual_seed(3)
+    direct = CRITICS.get("token_attention").cls(
+        CRITICS.get("token_attention").cls.scaled_config(
+            CRITICS.get("token_attention").config(), 1.0), (11,))
+    after_direct = torch.rand(1)
+    torch.manual_seed(3)
+    matched, facts = build_critic("token_attention", {}, (11,), 3, dueling=False,
+                                  match_params_of="mlp")
+    assert facts["critic/width_scale"] == 1.0  # 11 inputs: the defaults already match best
+    assert torch.equal(torch.rand(1), after_direct)
+    for a, b in zip(direct.parameters(), matched.parameters(), strict=True):
+        assert torch.equal(a, b)

@@ -95,7 +95,7 @@ def untrained_success(spec: RunSpec) -> float:
     _seed_everything(spec.seed)
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels,
                         spec.env.test_levels, seed=spec.env.level_seed, **spec.env.params)
-    agent = _build_agent(spec, split)
+    agent, _ = _build_agent(spec, split)
     result = evaluate_levels(split.make_env, split.train, spec.budget.eval_episodes,
                              seed=12345, gamma=agent.config.gamma, q_function=agent.q_values)
     return float(np.mean(result.successes))

@@ -223,3 +223,12 @@ def test_sweep_members_share_their_test_levels():
     assert [lv.fingerprint for lv in small.test] == [lv.fingerprint for lv in large.test]
     # and the training sets are nested: the first draws are the same
     assert [lv.fingerprint for lv in small.train] == [lv.fingerprint for lv in large.train[:4]]
+
+
+def test_match_params_of_is_resolved_and_validated(write_suite):
+    suite = load_suite(write_suite(
+        BASE + 'critic = { id = "token_attention", match_params_of = "mlp" }\n'))
+    assert suite.agents[0].critic.match_params_of == "mlp"
+    err = _error(write_suite, BASE + 'critic = { id = "token_attention", match_params_of = "mpl" }\n')
+    assert err.path == "agent[0].critic.match_params_of"
+    assert "did you mean 'mlp'" in str(err)
