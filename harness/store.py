@@ -12,6 +12,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from harness.record import RunRecord
 
 SCHEMA_VERSION = 1
@@ -35,7 +37,14 @@ create table if not exists curves (
     step integer not null, name text not null, value real
 );
 create index if not exists curves_run on curves(run_id, name, step);
+create table if not exists arrays (
+    run_id text not null references runs(run_id) on delete cascade,
+    name text not null, shape_json text not null, values_json text not null,
+    primary key (run_id, name)
+);
 """
+# ``arrays`` came after schema version 1 without changing what version 1 means: it is created
+# when missing, so older stores open unchanged and older readers ignore it.
 
 
 class StoreError(RuntimeError):
@@ -107,10 +116,16 @@ class Store:
     # -- writing -------------------------------------------------------------------------
 
     def write_record(self, record: RunRecord) -> None:
-        """Insert or replace one run with its metrics and curves, in one transaction."""
+        """Insert or replace one run with its metrics, curves and arrays, in one transaction.
+
+        Raises:
+            ValueError: an array is not a rectangular nested list of numbers (nothing of the
+                run is written).
+        """
         with self._transaction():
             self._con.execute("delete from metrics where run_id = ?", (record.run_id,))
             self._con.execute("delete from curves where run_id = ?", (record.run_id,))
+            self._con.execute("delete from arrays where run_id = ?", (record.run_id,))
             self._con.execute(
                 "insert or replace into runs values (?,?,?,?,?,?,?,?,?,?,?,?,?)",
                 (record.run_id, record.suite, record.env, record.agent, record.attack,
@@ -123,6 +138,10 @@ class Store:
             self._con.executemany(
                 "insert into curves values (?,?,?,?)",
                 [(record.run_id, int(s), n, _finite_or_none(v)) for s, n, v in record.curves])
+            self._con.executemany(
+                "insert into arrays values (?,?,?,?)",
+                [(record.run_id, name, *_array_json(values))
+                 for name, values in sorted(record.arrays.items())])
 
     def write_metrics(self, run_id: str, metrics: dict[str, float]) -> None:
         """Add or replace derived metrics of an existing run (cross-run metrics)."""
@@ -169,6 +188,17 @@ class Store:
                 (int(step), name, float("nan") if value is None else float(value)))
         return out
 
+    def arrays(self) -> dict[str, dict[str, np.ndarray]]:
+        """``run_id -> {array name: float64 array of its stored shape}``; NaN where the stored
+        value is null."""
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for run_id, name, shape_json, values_json in self._con.execute(
+                "select run_id, name, shape_json, values_json from arrays order by run_id, name"):
+            flat = [np.nan if v is None else v for v in json.loads(values_json)]
+            out.setdefault(run_id, {})[name] = np.array(flat, dtype=np.float64).reshape(
+                json.loads(shape_json))
+        return out
+
 
 class _Transaction:
     def __init__(self, con: sqlite3.Connection) -> None:
@@ -179,6 +209,14 @@ class _Transaction:
 
     def __exit__(self, exc_type: object, *rest: object) -> None:
         self._con.execute("rollback" if exc_type else "commit")
+
+
+def _array_json(values: list[Any]) -> tuple[str, str]:
+    """``(shape_json, values_json)`` of a rectangular nested list: the shape and the row-major
+    flat values, non-finite ones as null (JSON has no NaN)."""
+    array = np.asarray(values, dtype=np.float64)  # ragged or non-numeric input raises here
+    flat = [_finite_or_none(v) for v in array.ravel().tolist()]
+    return json.dumps(list(array.shape)), json.dumps(flat)
 
 
 def _finite_or_none(value: float) -> float | None:

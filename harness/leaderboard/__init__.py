@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from harness.leaderboard.generalization import attention_maps, level_sweeps
 from harness.leaderboard.render import render_csv, render_html, render_markdown
 from harness.leaderboard.tables import (
     Cell, CellKey, Leaderboard, Section, build_cells, group_sections,
@@ -31,7 +32,8 @@ HTML_FILENAME = "index.html"
 
 
 def build_leaderboard(store: Store) -> Leaderboard:
-    """Summarize every run in ``store`` into (suite, env) sections of cells.
+    """Summarize every run in ``store`` into (suite, env) sections of cells, with the cells'
+    attention maps and the metrics versus ``train_levels`` of swept envs.
 
     Args:
         store: the results store to read; it is not modified.
@@ -39,8 +41,11 @@ def build_leaderboard(store: Store) -> Leaderboard:
     Returns:
         The leaderboard; it has no sections when the store has no runs.
     """
-    cells = build_cells(store.runs(), store.metrics(), store.curves())
-    return Leaderboard(sections=group_sections(cells))
+    runs, metrics = store.runs(), store.metrics()
+    cells = build_cells(runs, metrics, store.curves())
+    return Leaderboard(sections=group_sections(cells),
+                       attention=attention_maps(runs, store.arrays()),
+                       level_sweeps=level_sweeps(runs, metrics))
 
 
 def write_leaderboard(store: Store, out_dir: Path) -> list[Path]:

@@ -14,6 +14,7 @@ import math
 from collections.abc import Sequence
 
 from harness.leaderboard import svg
+from harness.leaderboard.generalization import AttentionMap, LevelSweep, SweepLine
 from harness.leaderboard.tables import (
     BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, LEARNING_CURVE, Cell, Leaderboard, Section,
     rate_bands,
@@ -26,6 +27,8 @@ CSV_COLUMNS = ("suite", "env", "agent", "attack", "defense", "metric", "n", "iqm
 NO_RUNS = "No runs in the store yet; run a suite first (`bellwether run <suite.toml>`)."
 MISSING = "—"
 ESTIMATE_HEADER = f"IQM [{CI_LEVEL:.0%} CI]"
+LEVELS_TITLE = "Generalization vs number of training levels"
+LEVELS_ID = "train-levels"
 
 
 def format_number(value: float) -> str:
@@ -134,14 +137,61 @@ def _md_all_metrics(section: Section) -> list[str]:
                        "median"], rows), ""]
 
 
+def _md_attention(index: int, maps: Sequence[AttentionMap]) -> list[str]:
+    """Where a section's attention heatmaps are, and their numbers: one row per cell and
+    attended row, one column per head."""
+    if not maps:
+        return []
+    heads = max(len(m.values) for m in maps)
+    rows = [[_md_text(m.key.agent), _md_text(m.key.attack), _md_text(m.key.defense),
+             str(m.runs), _md_text(label),
+             *(format_number(m.values[h][r]) if h < len(m.values) else ""
+               for h in range(heads))]
+            for m in maps for r, label in enumerate(m.row_labels)]
+    return [f"**Attention** (`{_md_text(maps[0].name)}`, mean over the ok seeds of the final "
+            f"greedy policy's weights on probe states of the test levels): heatmaps in "
+            f"index.html, `#{_html_section_id(index)}`.", "",
+            *_md_table(["agent", "attack", "defense", "seeds", "row",
+                        *(f"head {h}" for h in range(heads))], rows), ""]
+
+
+def _sweep_header(sweep: LevelSweep) -> list[str]:
+    return ["agent", "attack", "defense", *(f"train_levels={k}" for k in sweep.train_levels)]
+
+
+def _sweep_cells(sweep: LevelSweep) -> list[tuple[SweepLine, list[Summary | None]]]:
+    """Each line with its summary at every swept ``train_levels`` (None where it has none)."""
+    return [(line, [dict(line.points).get(k) for k in sweep.train_levels])
+            for line in sweep.lines]
+
+
+def _md_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
+    """The metric-versus-train_levels tables, when some env sweeps ``train_levels``."""
+    if not sweeps:
+        return []
+    lines = [f"## {_md_text(LEVELS_TITLE)}", "",
+             f"{ESTIMATE_HEADER} over the ok seeds at each number of training levels; plots "
+             f"in index.html, `#{LEVELS_ID}`.", ""]
+    for sweep in sweeps:
+        rows = [[_md_text(line.agent), _md_text(line.attack), _md_text(line.defense),
+                 *(format_estimate(s) for s in summaries)]
+                for line, summaries in _sweep_cells(sweep)]
+        lines += [f"### {_md_text(sweep.title)}: {_md_text(sweep.metric)}", "",
+                  f"Fixed env fields: `{_md_text(sweep.fixed)}`", "",
+                  *_md_table(_sweep_header(sweep), rows), ""]
+    return lines
+
+
 def render_markdown(board: Leaderboard) -> str:
     """The leaderboard as Markdown: one headline table per (suite, env), then all metrics."""
     lines = [f"# {TITLE}", ""]
     if not board.sections:
         return "\n".join([*lines, NO_RUNS, ""])
     lines += [_describe_counts(board), _describe_statistics(), ""]
-    for section in board.sections:
+    for index, section in enumerate(board.sections):
         lines += _md_section(section)
+        lines += _md_attention(index, board.attention_of(section))
+    lines += _md_level_sweeps(board.level_sweeps)
     lines += ["## All metrics", ""]
     for section in board.sections:
         lines += _md_all_metrics(section)
@@ -269,10 +319,49 @@ def _section_plots(section: Section) -> list[str]:
     return ['<div class="plots">', *plots, "</div>"]
 
 
-def _html_section(index: int, section: Section) -> list[str]:
-    return [f'<section id="section-{index}">', f"<h2>{_esc(_section_title(section))}</h2>",
+def _html_attention(maps: Sequence[AttentionMap]) -> list[str]:
+    """One heatmap per cell with attention arrays (heads across, rows or tokens down)."""
+    if not maps:
+        return []
+    plots = [svg.heatmap_chart(m.values, m.row_labels,
+                               f"Attention ({m.name}, mean of {m.runs} seeds): {m.key.label}")
+             for m in maps]
+    return ["<h3>Attention of the final greedy policy on test-level probe states</h3>",
+            '<div class="plots">', *plots, "</div>"]
+
+
+def _html_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
+    """The metric-versus-train_levels plots, each followed by its table."""
+    if not sweeps:
+        return []
+    out = [f'<section id="{LEVELS_ID}">', f"<h2>{_esc(LEVELS_TITLE)}</h2>",
+           f'<p class="note">{_esc(ESTIMATE_HEADER)} over the ok seeds at each number of '
+           f"training levels.</p>"]
+    for sweep in sweeps:
+        title = f"{sweep.metric} vs train_levels (IQM, {CI_LEVEL:.0%} CI): {sweep.title}"
+        rows = ["<tr>" + "".join(f"<td>{_esc(v)}</td>" for v in (line.agent, line.attack,
+                                                                 line.defense))
+                + "".join(_html_estimate(s) for s in summaries) + "</tr>"
+                for line, summaries in _sweep_cells(sweep)]
+        out += [f"<h3>{_esc(sweep.title)}: {_esc(sweep.metric)}</h3>",
+                f'<p class="note">Fixed env fields: <code>{_esc(sweep.fixed)}</code></p>',
+                svg.level_sweep_chart([(line.label, line.points) for line in sweep.lines],
+                                      sweep.train_levels, title, y_label=sweep.metric),
+                *_html_table(_sweep_header(sweep), rows)]
+    return [*out, "</section>"]
+
+
+def _html_section_id(index: int) -> str:
+    """The HTML anchor of the ``index``-th (suite, env) section, also cited in Markdown."""
+    return f"section-{index}"
+
+
+def _html_section(index: int, section: Section,
+                  maps: Sequence[AttentionMap] = ()) -> list[str]:
+    return [f'<section id="{_html_section_id(index)}">',
+            f"<h2>{_esc(_section_title(section))}</h2>",
             *_html_headline(section), *_html_security(section), *_html_failed(section),
-            *_section_plots(section),
+            *_section_plots(section), *_html_attention(maps),
             *_html_all_metrics(section), "</section>"]
 
 
@@ -281,10 +370,14 @@ def render_html(board: Leaderboard) -> str:
     if board.sections:
         content = [f'<p class="note">{_esc(_describe_counts(board))} '
                    f"{_esc(_describe_statistics())}</p>",
-                   "<nav><ul>", *(f'<li><a href="#section-{i}">{_esc(_section_title(s))}</a></li>'
-                                  for i, s in enumerate(board.sections)), "</ul></nav>"]
+                   "<nav><ul>", *(f'<li><a href="#{_html_section_id(i)}">'
+                                  f"{_esc(_section_title(s))}</a></li>"
+                                  for i, s in enumerate(board.sections)),
+                   *([f'<li><a href="#{LEVELS_ID}">{_esc(LEVELS_TITLE)}</a></li>']
+                     if board.level_sweeps else []), "</ul></nav>"]
         for index, section in enumerate(board.sections):
-            content += _html_section(index, section)
+            content += _html_section(index, section, board.attention_of(section))
+        content += _html_level_sweeps(board.level_sweeps)
     else:
         content = [f'<p class="note">{_esc(NO_RUNS)}</p>']
     return "\n".join([

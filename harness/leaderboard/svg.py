@@ -216,3 +216,138 @@ def dumbbell_chart(
             body.append(f'<rect x="{num(px(second.value) - 4)}" y="{num(y - 4)}" width="8" '
                         f'height="8" fill="{hues[1]}"/>')
     return frame(right + 20, bottom + 28, title, body)
+
+
+# Sequential blues (ColorBrewer "Blues" ends) for heatmaps: light = low, dark = high.
+HEAT_LOW = (247, 251, 255)
+HEAT_HIGH = (8, 48, 107)
+HEAT_LEGEND_STEPS = 10
+
+
+def heat_colour(value: float, low: float = 0.0, high: float = 1.0) -> str:
+    """The heatmap colour of ``value`` on [low, high] (clipped), as ``#rrggbb``."""
+    t = min(max((value - low) / (high - low), 0.0), 1.0) if math.isfinite(value) else 0.0
+    r, g, b = (round(a + t * (z - a)) for a, z in zip(HEAT_LOW, HEAT_HIGH))
+    return f"#{r:02x}{g:02x}{b:02x}"
+
+
+def heatmap_chart(
+    values: Sequence[Sequence[float]], row_labels: Sequence[str], title: str,
+    column_prefix: str = "head", caption: str = "mean attention weight",
+) -> str:
+    """A [columns × rows] matrix drawn with rows down and columns across, on a fixed [0, 1]
+    colour scale (so charts compare), each square printed with its value, legend below.
+
+    Args:
+        values: ``[columns][rows]``, e.g. ``[heads][rows]`` attention weights.
+        row_labels: one label per row, drawn left of it.
+        title: the chart title.
+        column_prefix: columns are labelled ``<prefix> 0``, ``<prefix> 1``, …
+        caption: what the colour scale measures.
+
+    Returns:
+        An SVG string; the "no data" chart when ``values`` is empty.
+    """
+    if not values or not values[0]:
+        return no_data_chart(title)
+    cell_w, cell_h = 64.0, 22.0
+    left = min(max(16.0 + 6.5 * max(len(label) for label in row_labels), 60.0), 320.0)
+    top = 50.0
+    bottom = top + cell_h * len(row_labels)
+    body = [text(left + cell_w * (c + 0.5), top - 8, f"{column_prefix} {c}", anchor="middle")
+            for c in range(len(values))]
+    for r, label in enumerate(row_labels):
+        y = top + cell_h * r
+        body.append(text(left - 8, y + cell_h / 2 + 4, label, anchor="end"))
+        for c, column in enumerate(values):
+            value = column[r]
+            x = left + cell_w * c
+            body.append(f'<rect x="{num(x)}" y="{num(y)}" width="{num(cell_w)}" '
+                        f'height="{num(cell_h)}" fill="{heat_colour(value)}" stroke="#fff"/>')
+            ink = "#fff" if math.isfinite(value) and value > 0.5 else "#222"
+            body.append(text(x + cell_w / 2, y + cell_h / 2 + 4,
+                             f"{value:.3f}" if math.isfinite(value) else "—", anchor="middle",
+                             extra=f' fill="{ink}"'))
+    step_w, legend_y = 16.0, bottom + 18
+    for k in range(HEAT_LEGEND_STEPS):
+        body.append(f'<rect x="{num(left + step_w * k)}" y="{num(legend_y)}" '
+                    f'width="{num(step_w)}" height="10" '
+                    f'fill="{heat_colour((k + 0.5) / HEAT_LEGEND_STEPS)}"/>')
+    legend_w = step_w * HEAT_LEGEND_STEPS
+    body += [text(left + legend_w * t, legend_y + 24, tick_label(t), anchor="middle")
+             for t in (0.0, 0.5, 1.0)]
+    body.append(text(left + legend_w + 10, legend_y + 9, caption))
+    # wide enough for the bold title too (about 7.5 px per character at 13 px), up to WIDTH
+    width = max(left + cell_w * len(values) + 16, left + legend_w + 26 + 6.5 * len(caption),
+                min(16 + 7.5 * len(title), WIDTH))
+    return frame(width, legend_y + 34, title, body)
+
+
+def level_sweep_chart(
+    series: Sequence[tuple[str, Sequence[tuple[int, Summary]]]], levels: Sequence[int],
+    title: str, y_label: str, x_label: str = "train_levels (log scale)",
+) -> str:
+    """IQM with CI whiskers versus number of training levels on a log x axis, one line per
+    series, a tick at every swept value, legend below.
+
+    Args:
+        series: ``(label, [(train_levels, summary), ...])`` per line, points sorted by
+            ``train_levels``; a point with a non-finite CI is drawn without whiskers.
+        levels: the swept ``train_levels`` (positive), one x tick each.
+        title: the chart title.
+        y_label: y-axis caption (the metric).
+        x_label: x-axis caption.
+
+    Returns:
+        An SVG string; the "no data" chart when no series has a point.
+    """
+    drawn = [(label, points) for label, points in series if points]
+    if not drawn or not levels:
+        return no_data_chart(title)
+    left, right, top, bottom = 64.0, WIDTH - 16.0, 36.0, 276.0
+    log_low, log_high = math.log10(min(levels)), math.log10(max(levels))
+    pad = (log_high - log_low) * 0.05 or 0.5
+    log_low, log_high = log_low - pad, log_high + pad
+    extent = [v for _, points in drawn for _, s in points
+              for v in (s.value, s.ci_low, s.ci_high) if math.isfinite(v)]
+    y_low, y_high, y_ticks = nice_ticks(min(extent), max(extent))
+
+    def px(k: float) -> float:
+        return scale(math.log10(k), log_low, log_high, left, right)
+
+    def py(value: float) -> float:
+        return scale(value, y_low, y_high, bottom, top)
+
+    body = [f'<rect x="{num(left)}" y="{num(top)}" width="{num(right - left)}" '
+            f'height="{num(bottom - top)}" fill="none" stroke="#999"/>']
+    for tick in y_ticks:
+        body.append(f'<line x1="{num(left)}" y1="{num(py(tick))}" x2="{num(right)}" '
+                    f'y2="{num(py(tick))}" stroke="#e5e5e5"/>')
+        body.append(text(left - 6, py(tick) + 4, tick_label(tick), anchor="end"))
+    for k in sorted(set(levels)):
+        body.append(f'<line x1="{num(px(k))}" y1="{num(top)}" x2="{num(px(k))}" '
+                    f'y2="{num(bottom)}" stroke="#e5e5e5"/>')
+        body.append(text(px(k), bottom + 16, tick_label(k), anchor="middle"))
+    body.append(text((left + right) / 2, bottom + 34, x_label, anchor="middle"))
+    body.append(text(14, (top + bottom) / 2, y_label, anchor="middle",
+                     extra=f' transform="rotate(-90 14 {num((top + bottom) / 2)})"'))
+    for index, (label, points) in enumerate(drawn):
+        hue = colour(index)
+        if len(points) > 1:
+            xy = _points([px(k) for k, _ in points], [py(s.value) for _, s in points])
+            body.append(f'<polyline points="{xy}" fill="none" stroke="{hue}" '
+                        f'stroke-width="1.8"/>')
+        for k, s in points:
+            x = px(k)
+            if math.isfinite(s.ci_low) and math.isfinite(s.ci_high):
+                y0, y1 = py(s.ci_low), py(s.ci_high)
+                body.append(f'<line x1="{num(x)}" y1="{num(y0)}" x2="{num(x)}" y2="{num(y1)}" '
+                            f'stroke="{hue}" stroke-width="1.5"/>')
+                body.extend(f'<line x1="{num(x - 3)}" y1="{num(y)}" x2="{num(x + 3)}" '
+                            f'y2="{num(y)}" stroke="{hue}" stroke-width="1.5"/>' for y in (y0, y1))
+            body.append(f'<circle cx="{num(x)}" cy="{num(py(s.value))}" r="3.5" fill="{hue}"/>')
+        legend_y = bottom + 52 + 18 * index
+        body.append(f'<rect x="{num(left)}" y="{num(legend_y - 10)}" width="12" height="12" '
+                    f'fill="{hue}"/>')
+        body.append(text(left + 18, legend_y, label))
+    return frame(WIDTH, bottom + 52 + 18 * len(drawn), title, body)

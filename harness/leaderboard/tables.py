@@ -9,11 +9,14 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import groupby
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from harness.stats import Summary, summarize
+
+if TYPE_CHECKING:  # generalization.py builds on this module's cell keys
+    from harness.leaderboard.generalization import AttentionMap, LevelSweep
 
 LEARNING_CURVE = "train/episode_return"
 """The curve drawn as the learning curve (step = environment frames)."""
@@ -131,9 +134,20 @@ class Section:
 
 @dataclass(frozen=True)
 class Leaderboard:
-    """All cells of a store, grouped into (suite, env) sections in sorted order."""
+    """All cells of a store, grouped into (suite, env) sections in sorted order.
+
+    ``attention`` holds the cells' mean attention maps and ``level_sweeps`` the metrics
+    versus ``train_levels`` (``harness.leaderboard.generalization``); both empty by default.
+    """
 
     sections: tuple[Section, ...]
+    attention: tuple[AttentionMap, ...] = ()
+    level_sweeps: tuple[LevelSweep, ...] = ()
+
+    def attention_of(self, section: Section) -> tuple[AttentionMap, ...]:
+        """The attention maps of ``section``'s cells, in row order."""
+        return tuple(m for m in self.attention
+                     if (m.key.suite, m.key.env) == (section.suite, section.env))
 
     @property
     def cells(self) -> tuple[Cell, ...]:

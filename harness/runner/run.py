@@ -180,8 +180,6 @@ def _attention_arrays(split: Split, agent: Any, eval_seed: int) -> dict[str, lis
         return {}
     states = probe_observations(split, agent.q_values, agent.config.gamma, eval_seed,
                                 limit=ATTENTION_PROBE_STATES)
-    if states.shape[0] == 0:
-        return {}
     agent.q_values(states)
     weights = body.attention_weights                                   # [E, heads, rows]
     return {ATTENTION_MEAN: weights.to(torch.float64).mean(dim=0).tolist()}

@@ -1,0 +1,226 @@
+"""Store rows -> the generalization views: attention heatmaps and metrics versus train_levels.
+
+Two pure builders, both sorted explicitly so the same store gives the same leaderboard:
+
+- :func:`attention_maps`: per cell, the ``attention/mean`` arrays ([heads, rows]) of its ok
+  runs averaged over seeds.
+- :func:`level_sweeps`: when env specs of a suite differ only in ``train_levels``, the IQM and
+  CI of ``gap`` and ``return/test`` at each ``train_levels``, one line per agent × attack ×
+  defense. Runs are grouped by their ``spec_json`` (env id, split, fixed env fields), never by
+  parsing env labels.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from itertools import groupby
+from typing import Any
+
+import numpy as np
+
+from harness.leaderboard.tables import (
+    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, CellKey, cell_key,
+)
+from harness.record import ATTENTION_MEAN
+from harness.stats import Summary, summarize
+
+SWEEP_METRICS = ("gap", "return/test")
+"""Metrics plotted against ``train_levels``, in this order."""
+
+ENTITY_ROW_CRITICS = frozenset({"ego_attention"})
+"""Critics whose attention rows are entities with the ego first; other critics attend over
+feature tokens."""
+
+
+@dataclass(frozen=True)
+class AttentionMap:
+    """The mean attention of one cell.
+
+    Attributes:
+        key: the cell.
+        name: the array name (``attention/mean``).
+        values: ``[heads][rows]`` mean over the cell's ok runs that have the array.
+        row_labels: one label per row (``row 0 (ego)``, ``row 1``, … or ``token 0``, …).
+        runs: number of runs averaged.
+    """
+
+    key: CellKey
+    name: str
+    values: tuple[tuple[float, ...], ...]
+    row_labels: tuple[str, ...]
+    runs: int
+
+
+@dataclass(frozen=True)
+class SweepLine:
+    """One agent × attack × defense across ``train_levels``: ``(train_levels, summary)``
+    points sorted by ``train_levels``, only those with a finite IQM."""
+
+    agent: str
+    attack: str
+    defense: str
+    points: tuple[tuple[int, Summary], ...]
+
+    @property
+    def label(self) -> str:
+        """``agent / attack``, plus ``/ defense`` for defended runs."""
+        return f"{self.agent} / {self.attack}" + (
+            f" / {self.defense}" if self.defense != "none" else "")
+
+
+@dataclass(frozen=True)
+class LevelSweep:
+    """``metric`` versus ``train_levels`` for env specs that differ only in ``train_levels``.
+
+    Attributes:
+        suite: the suite.
+        env_id: the level family.
+        split: the split name.
+        fixed: the other env fields shared by the group (``test_levels``, ``level_seed``,
+            ``params``) as sorted compact JSON.
+        metric: the plotted metric.
+        train_levels: every swept value, ascending (at least two).
+        lines: one per agent × attack × defense, sorted by (agent, attack, defense).
+    """
+
+    suite: str
+    env_id: str
+    split: str
+    fixed: str
+    metric: str
+    train_levels: tuple[int, ...]
+    lines: tuple[SweepLine, ...]
+
+    @property
+    def title(self) -> str:
+        """``suite / env id / split``."""
+        return f"{self.suite} / {self.env_id} / {self.split}"
+
+
+def row_labels(critic_id: str, rows: int) -> tuple[str, ...]:
+    """Labels of the attended rows: entities (ego first) for :data:`ENTITY_ROW_CRITICS`,
+    feature tokens otherwise."""
+    if critic_id in ENTITY_ROW_CRITICS:
+        return tuple(f"row {i} (ego)" if i == 0 else f"row {i}" for i in range(rows))
+    return tuple(f"token {i}" for i in range(rows))
+
+
+def _spec(run: Mapping[str, Any]) -> dict[str, Any]:
+    """The run's spec as a dict; ``{}`` when ``spec_json`` is not a JSON object."""
+    try:
+        spec = json.loads(run.get("spec_json") or "{}")
+    except json.JSONDecodeError:
+        return {}
+    return spec if isinstance(spec, dict) else {}
+
+
+def _critic_id(run: Mapping[str, Any]) -> str:
+    agent = _spec(run).get("agent")
+    critic = agent.get("critic") if isinstance(agent, dict) else None
+    return str(critic.get("id", "")) if isinstance(critic, dict) else ""
+
+
+def attention_maps(
+    runs: Sequence[Mapping[str, Any]], arrays: Mapping[str, Mapping[str, np.ndarray]],
+    name: str = ATTENTION_MEAN,
+) -> tuple[AttentionMap, ...]:
+    """The seed-mean of array ``name`` per cell, for the cells whose ok runs stored it.
+
+    Args:
+        runs: rows of the ``runs`` table (``Store.runs()``).
+        arrays: ``run_id -> {name: array}`` (``Store.arrays()``); arrays are ``[heads, rows]``.
+        name: the array to average.
+
+    Returns:
+        Maps sorted by cell key. Within a cell, runs are taken in (seed, run_id) order and
+        only those with the first run's shape are averaged.
+    """
+    ordered = sorted(runs, key=lambda run: (cell_key(run), int(run["seed"]), str(run["run_id"])))
+    out = []
+    for key, group in groupby(ordered, key=cell_key):
+        members = [run for run in group if run["status"] == "ok"
+                   and np.ndim(arrays.get(run["run_id"], {}).get(name)) == 2]
+        if not members:
+            continue
+        shape = arrays[members[0]["run_id"]][name].shape
+        stack = np.stack([arrays[run["run_id"]][name] for run in members
+                          if arrays[run["run_id"]][name].shape == shape])   # [seeds, heads, rows]
+        mean = stack.mean(axis=0)
+        out.append(AttentionMap(
+            key=key, name=name,
+            values=tuple(tuple(float(v) for v in head) for head in mean),
+            row_labels=row_labels(_critic_id(members[0]), shape[1]), runs=int(stack.shape[0])))
+    return tuple(out)
+
+
+def _sweep_group(run: Mapping[str, Any]) -> tuple[tuple[str, str, str, str], int] | None:
+    """``((suite, env id, split, fixed-fields JSON), train_levels)`` from ``spec_json``, or
+    None when the spec has no resolved env."""
+    env = _spec(run).get("env")
+    if not isinstance(env, dict) or not {"id", "split", "train_levels"} <= env.keys():
+        return None
+    fixed = {k: v for k, v in env.items() if k not in {"id", "label", "split", "train_levels"}}
+    return ((str(run["suite"]), str(env["id"]), str(env["split"]),
+             json.dumps(fixed, sort_keys=True, separators=(",", ":"))),
+            int(env["train_levels"]))
+
+
+def level_sweeps(
+    runs: Sequence[Mapping[str, Any]], metrics: Mapping[str, Mapping[str, float]],
+    names: Sequence[str] = SWEEP_METRICS,
+) -> tuple[LevelSweep, ...]:
+    """Each of ``names`` versus ``train_levels``, for every group of env specs that differ
+    only in ``train_levels`` (at least two values).
+
+    Args:
+        runs: rows of the ``runs`` table; a run's group and ``train_levels`` come from its
+            ``spec_json``, runs without an env spec are left out.
+        metrics: ``run_id -> {name: value}`` (``Store.metrics()``).
+        names: the metrics, one sweep per group and metric (when some run has it).
+
+    Returns:
+        Sweeps sorted by (suite, env id, split, fixed fields), then in ``names`` order. Each
+        point is the IQM over the ok runs of one (agent, attack, defense, train_levels) with
+        the leaderboard's bootstrap CI; points without a finite IQM are left out.
+    """
+    # group -> (agent, attack, defense, train_levels) -> [(seed, run_id)] of the ok runs
+    samples: dict[tuple[str, str, str, str],
+                  dict[tuple[str, str, str, int], list[tuple[int, str]]]] = {}
+    for run in runs:
+        found = _sweep_group(run)
+        if found is None:
+            continue
+        group, train_levels = found
+        key = cell_key(run)
+        ids = samples.setdefault(group, {}).setdefault(
+            (key.agent, key.attack, key.defense, train_levels), [])
+        if run["status"] == "ok":
+            ids.append((int(run["seed"]), str(run["run_id"])))
+    out = []
+    for group, lines in sorted(samples.items()):
+        levels = tuple(sorted({k for *_, k in lines}))
+        if len(levels) < 2:
+            continue
+        for name in names:
+            built = []
+            for line in sorted({(a, b, c) for a, b, c, _ in lines}):
+                points = []
+                for k in levels:
+                    # seed order, as in the cell tables, so the CIs agree with them
+                    ids = [i for _, i in sorted(lines.get((*line, k), []))]
+                    if not any(name in metrics.get(i, {}) for i in ids):
+                        continue
+                    summary = summarize([metrics.get(i, {}).get(name, np.nan) for i in ids],
+                                        stat="iqm", reps=BOOTSTRAP_REPS,
+                                        alpha=1.0 - CI_LEVEL, seed=BOOTSTRAP_SEED)
+                    if np.isfinite(summary.value):
+                        points.append((k, summary))
+                if points:
+                    built.append(SweepLine(*line, points=tuple(points)))
+            if built:
+                out.append(LevelSweep(suite=group[0], env_id=group[1], split=group[2],
+                                      fixed=group[3], metric=name, train_levels=levels,
+                                      lines=tuple(built)))
+    return tuple(out)
