@@ -65,6 +65,11 @@ TIERS = ("smoke", "sanity", "full")
 Tier = Literal["smoke", "sanity", "full"]
 
 
+# Budget factors of the tiers a suite does not declare (``[budget.tiers.<tier>]``).
+TIER_SCALE: dict[str, float] = {"smoke": 0.02, "sanity": 0.2, "full": 1.0}
+TIER_MIN_FRAMES = 1_000
+
+
 class TierBudget(_Strict):
     """``[budget.tiers.<tier>]``: overrides of ``frames`` / ``eval_episodes`` for one tier."""
 
@@ -75,8 +80,8 @@ class TierBudget(_Strict):
 class BudgetSection(_Strict):
     """``[budget]``: environment frames per run and greedy episodes per level.
 
-    ``tiers`` optionally overrides either number per tier; a tier that is not declared (and
-    ``full`` unless declared) uses ``frames`` and ``eval_episodes`` as written.
+    ``tiers`` optionally overrides either number per tier; see :meth:`Suite.budget` for the
+    tiers that are not declared.
     """
 
     frames: Annotated[int, Field(gt=0, le=100_000_000)]
@@ -314,13 +319,22 @@ class Suite:
         return list(self.model.expect)
 
     def budget(self, tier: Tier = "full") -> BudgetSpec:
-        """The budget of ``tier``: ``[budget]`` with ``[budget.tiers.<tier>]`` applied."""
+        """The budget of ``tier``: ``[budget]`` with ``[budget.tiers.<tier>]`` applied.
+
+        A tier the suite does not declare scales ``[budget]`` by :data:`TIER_SCALE`
+        (frames × factor, at least :data:`TIER_MIN_FRAMES`; ``smoke`` evaluates one episode per
+        level); ``full`` is ``[budget]`` as written unless declared.
+        """
         budget = self.model.budget
+        frames, episodes = budget.frames, budget.eval_episodes
+        if tier not in budget.tiers and tier != "full":
+            frames = min(frames, max(TIER_MIN_FRAMES, round(frames * TIER_SCALE[tier])))
+            episodes = 1 if tier == "smoke" else episodes
         override = budget.tiers.get(tier, TierBudget())
         return BudgetSpec(
-            frames=override.frames if override.frames is not None else budget.frames,
+            frames=override.frames if override.frames is not None else frames,
             eval_episodes=(override.eval_episodes if override.eval_episodes is not None
-                           else budget.eval_episodes))
+                           else episodes))
 
     def suite_hash(self) -> str:
         """Content hash of the validated suite (key order independent)."""

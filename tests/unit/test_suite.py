@@ -232,3 +232,13 @@ def test_match_params_of_is_resolved_and_validated(write_suite):
     err = _error(write_suite, BASE + 'critic = { id = "token_attention", match_params_of = "mpl" }\n')
     assert err.path == "agent[0].critic.match_params_of"
     assert "did you mean 'mlp'" in str(err)
+
+
+def test_undeclared_tiers_scale_the_budget(write_suite):
+    suite = load_suite(write_suite(BASE.replace("frames = 1000", "frames = 50_000")
+                                   .replace("eval_episodes = 1", "eval_episodes = 5")))
+    assert (suite.budget("smoke").frames, suite.budget("smoke").eval_episodes) == (1_000, 1)
+    assert (suite.budget("sanity").frames, suite.budget("sanity").eval_episodes) == (10_000, 5)
+    assert (suite.budget("full").frames, suite.budget("full").eval_episodes) == (50_000, 5)
+    tiny = load_suite(write_suite(BASE.replace("frames = 1000", "frames = 600"), "t.toml"))
+    assert tiny.budget("smoke").frames == 600  # never scaled up
