@@ -81,6 +81,18 @@ def frame(width: float, height: float, title: str, body: Sequence[str]) -> str:
         "</svg>"])
 
 
+def plot_area(left: float, top: float, right: float, bottom: float,
+              y_ticks: Sequence[float], py: Callable[[float], float]) -> list[str]:
+    """The plot rectangle with a light horizontal grid line and a label per y tick."""
+    body = [f'<rect x="{num(left)}" y="{num(top)}" width="{num(right - left)}" '
+            f'height="{num(bottom - top)}" fill="none" stroke="#999"/>']
+    for tick in y_ticks:
+        body.append(f'<line x1="{num(left)}" y1="{num(py(tick))}" x2="{num(right)}" '
+                    f'y2="{num(py(tick))}" stroke="#e5e5e5"/>')
+        body.append(text(left - 6, py(tick) + 4, tick_label(tick), anchor="end"))
+    return body
+
+
 def no_data_chart(title: str) -> str:
     """A small chart that says "no data", for sections without the plotted values."""
     return frame(WIDTH, 70, title, [text(WIDTH / 2, 48, "no data", anchor="middle",
@@ -120,12 +132,7 @@ def learning_curve_chart(
     def py(value: float) -> float:
         return scale(value, y_low, y_high, bottom, top)
 
-    body = [f'<rect x="{num(left)}" y="{num(top)}" width="{num(right - left)}" '
-            f'height="{num(bottom - top)}" fill="none" stroke="#999"/>']
-    for tick in y_ticks:
-        body.append(f'<line x1="{num(left)}" y1="{num(py(tick))}" x2="{num(right)}" '
-                    f'y2="{num(py(tick))}" stroke="#e5e5e5"/>')
-        body.append(text(left - 6, py(tick) + 4, tick_label(tick), anchor="end"))
+    body = plot_area(left, top, right, bottom, y_ticks, py)
     for tick in x_ticks:
         body.append(text(px(tick), bottom + 16, tick_label(tick), anchor="middle"))
     body.append(text((left + right) / 2, bottom + 34, x_label, anchor="middle"))
@@ -318,12 +325,7 @@ def level_sweep_chart(
     def py(value: float) -> float:
         return scale(value, y_low, y_high, bottom, top)
 
-    body = [f'<rect x="{num(left)}" y="{num(top)}" width="{num(right - left)}" '
-            f'height="{num(bottom - top)}" fill="none" stroke="#999"/>']
-    for tick in y_ticks:
-        body.append(f'<line x1="{num(left)}" y1="{num(py(tick))}" x2="{num(right)}" '
-                    f'y2="{num(py(tick))}" stroke="#e5e5e5"/>')
-        body.append(text(left - 6, py(tick) + 4, tick_label(tick), anchor="end"))
+    body = plot_area(left, top, right, bottom, y_ticks, py)
     for k in sorted(set(levels)):
         body.append(f'<line x1="{num(px(k))}" y1="{num(top)}" x2="{num(px(k))}" '
                     f'y2="{num(bottom)}" stroke="#e5e5e5"/>')
