@@ -197,8 +197,8 @@ class PoisonAttack(Transform):
 
     def poison(self, tensordict: TensorDictBase, mask: torch.Tensor) -> None:
         """Replace the selected rows' fields in ``tensordict`` (set new tensors, never write
-        into the given ones)."""
-        raise NotImplementedError
+        into the given ones). Every registered family overrides it."""
+        raise TypeError(f"{type(self).__name__} is a PoisonAttack without poison()")
 
     def apply_trigger(self, observation: torch.Tensor) -> torch.Tensor:
         """Backdoor families: the observations ``[N, *obs]`` with the trigger written in."""
