@@ -6,6 +6,8 @@ Everything here is sorted explicitly, so the same store always gives the same ta
 
 from __future__ import annotations
 
+import re
+
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import groupby
@@ -52,9 +54,23 @@ class CellKey:
     defense: str
 
     @property
+    def order(self) -> tuple[tuple[tuple[str | int, ...], str], ...]:
+        """Row order: the fields in natural order, so ``[train_levels=4]`` comes before
+        ``[train_levels=16]``."""
+        # the text itself breaks ties ("0.01" and "0.1" have the same digit runs)
+        return tuple((_natural(field), field) for field in
+                     (self.suite, self.env, self.agent, self.attack, self.defense))
+
+    @property
     def label(self) -> str:
         """``agent / attack / defense``, the same order as the table columns."""
         return f"{self.agent} / {self.attack} / {self.defense}"
+
+
+def _natural(text: str) -> tuple[str | int, ...]:
+    """``"a[n=16]"`` → ``("a[n=", 16, "]")``: digit runs compare as numbers (strings and
+    numbers alternate, so two keys never compare a string with a number)."""
+    return tuple(int(part) if i % 2 else part for i, part in enumerate(re.split(r"(\d+)", text)))
 
 
 @dataclass(frozen=True, order=True)
@@ -265,7 +281,8 @@ def build_cells(
         metrics: ``run_id -> {name: value}`` (``Store.metrics()``).
         curves: ``run_id -> [(step, name, value)]`` (``Store.curves()``).
     """
-    ordered = sorted(runs, key=lambda run: (cell_key(run), int(run["seed"]), str(run["run_id"])))
+    ordered = sorted(runs, key=lambda run: (cell_key(run).order, int(run["seed"]),
+                                            str(run["run_id"])))
     cells = []
     for key, group in groupby(ordered, key=cell_key):
         members = list(group)
@@ -324,5 +341,5 @@ def group_sections(cells: Iterable[Cell]) -> tuple[Section, ...]:
     return tuple(
         Section(suite=suite, env=env, cells=tuple(group))
         for (suite, env), group in groupby(
-            sorted(cells, key=lambda cell: cell.key),
+            sorted(cells, key=lambda cell: cell.key.order),
             key=lambda cell: (cell.key.suite, cell.key.env)))

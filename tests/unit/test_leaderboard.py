@@ -152,3 +152,13 @@ def test_curve_band_interpolates_within_each_seed_only() -> None:
 
 def test_nice_ticks_end_on_round_values() -> None:
     assert nice_ticks(3.0, 97.0) == (0.0, 100.0, (0.0, 20.0, 40.0, 60.0, 80.0, 100.0))
+
+
+def test_cells_sort_numbers_in_labels_naturally() -> None:
+    from harness.leaderboard.tables import CellKey
+
+    keys = [CellKey("s", f"env[train_levels={n}]", "a", "none", "none") for n in (64, 4, 16)]
+    assert [k.env for k in sorted(keys, key=lambda k: k.order)] == [
+        "env[train_levels=4]", "env[train_levels=16]", "env[train_levels=64]"]
+    rates = [CellKey("s", "e", "a", f"flip[rate={r}]", "none") for r in ("0.1", "0.01")]
+    assert len({k.order for k in rates}) == 2  # equal digit runs still give distinct keys
