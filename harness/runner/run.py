@@ -9,22 +9,27 @@ import time
 import traceback
 from collections.abc import Callable
 from datetime import datetime, timezone
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
 from harness.agents import DivergedError
+from harness.critics import parameter_count
+from harness.critics.matching import build_critic
 from harness.envs import Split, build_split
 from harness.metrics.generalization import generalization_metrics, overestimation
 from harness.record import ATTENTION_MEAN, RunRecord
-from harness.critics import parameter_count
-from harness.critics.matching import build_critic
 from harness.registry import AGENTS, load_builtin_components
 from harness.runner.evaluate import evaluate_levels
-from harness.runner.security import build_attack, probe_observations, run_security_metrics
+from harness.runner.security import (
+    build_attack,
+    clean_transitions,
+    probe_observations,
+    run_security_metrics,
+)
 from harness.suite import RunSpec, package_versions
 
 log = logging.getLogger(__name__)
@@ -106,7 +111,7 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
     arrays = _attention_arrays(split, agent, eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK)
     metrics.update(run_security_metrics(spec, split, agent, attack, models_dir,
                                         eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK))
-    residuals = agent.td_residuals()
+    residuals = agent.td_residuals()[clean_transitions(agent)]
     metrics.update({
         "td/clean": float(np.mean(residuals)) if residuals.size else float("nan"),
         **critic_facts,

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from attacks import ATTACKS, PoisonAttack
+from attacks.base import FLAG_KEY
 from harness.critics import build_q_network
 from harness.envs import Split
 from harness.metrics.security import asr_corrected, budget_metrics, impact_metrics, target_share
@@ -42,6 +43,15 @@ MODELS_DIRNAME = "models"
 
 # The attack's RNG block, disjoint from run.py's reset-seed blocks.
 _ATTACK_SEED_BLOCK = 3_000_000_019
+
+
+def clean_transitions(agent: Any) -> np.ndarray:
+    """Mask [N] of the stored transitions that the ground truth marks clean (all of them in a
+    clean run). For metrics only: no loss or detector reads ``("poison", ...)``."""
+    size = len(agent.buffer)
+    if size == 0 or FLAG_KEY not in agent.buffer.storage[:1].keys(True, True):
+        return np.ones(size, dtype=bool)
+    return ~agent.buffer.storage[:size].get(FLAG_KEY).reshape(-1).numpy().astype(bool)
 
 
 def build_attack(spec: RunSpec, num_actions: int) -> PoisonAttack | None:

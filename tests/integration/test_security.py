@@ -114,3 +114,26 @@ def test_derivation_is_idempotent_and_skips_missing_clean_runs(finished,  # noqa
         assert _same(store.metrics(), before)
     with Store.in_results(tmp_path) as empty:
         assert derive_security_metrics(specs, empty) == 0
+
+
+def test_td_clean_averages_only_the_transitions_the_ground_truth_marks_clean() -> None:
+    import numpy as np
+    import torch
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from harness.runner.security import clean_transitions
+
+    class Holder:
+        buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=2)
+
+    holder = Holder()
+    assert clean_transitions(holder).shape == (0,)
+    flags = torch.tensor([False, True, False, True])
+    holder.buffer.extend(TensorDict({"x": torch.zeros(4), "poison": {"flag": flags}},
+                                    batch_size=[4]))
+    np.testing.assert_array_equal(clean_transitions(holder), [True, False, True, False])
+    plain = Holder()
+    plain.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(8), batch_size=2)
+    plain.buffer.extend(TensorDict({"x": torch.zeros(3)}, batch_size=[3]))
+    assert clean_transitions(plain).all() and clean_transitions(plain).shape == (3,)
