@@ -98,7 +98,7 @@ ENVS: Registry[Any] = Registry("env")
 # Modules whose import registers the built-in components. Optional backends register
 # adapters that import their package lazily, so this never imports highway_env or metaworld.
 _BUILTIN_MODULES = ("harness.envs", "harness.critics", "harness.regularizers", "harness.agents",
-                    "attacks")
+                    "attacks", "harness.detectors")
 
 
 def load_builtin_components() -> None:

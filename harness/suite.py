@@ -389,6 +389,12 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
     detectors = [_resolve_component(DETECTORS, d, f"detector[{i}]")
                  for i, d in enumerate(model.detector)]
     detectors = _relabel(detectors, [d.name for d in model.detector], "detector")
+    for i, entry in enumerate(model.detector):
+        if entry.mode is not None:
+            # Defended runs would train exactly like undefended ones until defenses exist.
+            raise ConfigError(f"detector[{i}].mode", entry.mode,
+                              "no mode yet: defenses (drop, downweight) are not built; omit "
+                              "mode to score transitions only")
     scorers = [d for d, e in zip(detectors, model.detector) if e.mode is None]
     defenses = [DefenseSpec(**d.model_dump(), mode=e.mode)
                 for d, e in zip(detectors, model.detector) if e.mode is not None]

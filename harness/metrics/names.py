@@ -22,7 +22,8 @@ SECURITY_METRICS = (
 COST_METRICS = ("q/overestimation", "td/clean", "cost/wall_s", "cost/frames_per_s", "cost/train_s",
                 "cost/eval_s", "cost/regularizer_s", "critic/parameters",
                 "critic/parameters_target", "critic/width_scale")
-DETECTOR_METRICS = ("auroc", "auprc", "tpr@1%fpr", "tpr@0.1%fpr", "pcr", "delay_frames")
+DETECTOR_METRICS = ("auroc", "auprc", "tpr@1%fpr", "tpr@0.1%fpr", "pcr", "delay_frames",
+                    "prevalence", "scan_s")
 
 KNOWN_METRICS = GENERALIZATION_METRICS + SECURITY_METRICS + COST_METRICS
 _DETECT = re.compile(r"^detect/[^/]+/(" + "|".join(re.escape(m) for m in DETECTOR_METRICS) + r")$")

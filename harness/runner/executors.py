@@ -28,6 +28,7 @@ from rich.progress import (
 )
 
 from harness.record import RunRecord
+from harness.runner.detection import derive_detection_metrics
 from harness.runner.run import provenance, run_one
 from harness.runner.security import MODELS_DIRNAME, derive_security_metrics
 from harness.store import Store
@@ -106,6 +107,7 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
     models_dir = store.path.parent / MODELS_DIRNAME
     if not todo:
         derive_security_metrics(specs, store, models_dir)
+        derive_detection_metrics(specs, store)
         return outcome
     workers = min(workers or default_workers(), len(todo))
     with _ProgressDisplay(todo, console) as display:
@@ -117,6 +119,7 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
         else:
             _run_pool(todo, store, workers, outcome, display, models_dir)
     derive_security_metrics(specs, store, models_dir)
+    derive_detection_metrics(specs, store)
     return outcome
 
 

@@ -23,6 +23,7 @@ from harness.envs import Split, build_split
 from harness.metrics.generalization import generalization_metrics, overestimation
 from harness.record import ATTENTION_MEAN, RunRecord
 from harness.registry import AGENTS, load_builtin_components
+from harness.runner.detection import SCORES_DIRNAME, run_detection_metrics
 from harness.runner.evaluate import evaluate_levels
 from harness.runner.security import (
     build_attack,
@@ -111,6 +112,8 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
     arrays = _attention_arrays(split, agent, eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK)
     metrics.update(run_security_metrics(spec, split, agent, attack, models_dir,
                                         eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK))
+    metrics.update(run_detection_metrics(
+        spec, agent, models_dir.parent / SCORES_DIRNAME if models_dir is not None else None))
     residuals = agent.td_residuals()[clean_transitions(agent)]
     metrics.update({
         "td/clean": float(np.mean(residuals)) if residuals.size else float("nan"),

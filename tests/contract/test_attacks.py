@@ -115,3 +115,19 @@ def test_dqn_loss_never_reads_the_poison_labels(entry, corridor: Split) -> None:
         loss, grads = _loss_and_grads(agent, variant)
         assert loss == reference[0]
         assert all(torch.equal(a, b) for a, b in zip(grads, reference[1]))
+
+
+@pytest.mark.parametrize("entry", ATTACK_ENTRIES)
+def test_detectors_never_read_the_poison_labels(entry, corridor: Split) -> None:  # noqa: ANN001
+    from harness.registry import DETECTORS
+
+    agent, _ = _attacked_agent(entry, corridor)
+    batch = agent.buffer.storage[:64].clone()
+    garbage = batch.clone()
+    garbage["poison"] = garbage["poison"].apply(
+        lambda t: torch.full_like(t, 7) if t.dtype != torch.bool else ~t)
+    for detector_entry in DETECTORS:
+        detector = detector_entry.cls(detector_entry.parse({}), agent)
+        reference = detector.score(batch)
+        for variant in (batch.exclude("poison"), garbage):
+            assert torch.equal(detector.score(variant), reference), detector_entry.name

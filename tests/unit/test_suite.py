@@ -242,3 +242,14 @@ def test_undeclared_tiers_scale_the_budget(write_suite):
     assert (suite.budget("full").frames, suite.budget("full").eval_episodes) == (50_000, 5)
     tiny = load_suite(write_suite(BASE.replace("frames = 1000", "frames = 600"), "t.toml"))
     assert tiny.budget("smoke").frames == 600  # never scaled up
+
+
+def test_detectors_score_and_defense_modes_are_refused_until_built(write_suite):
+    suite = load_suite(write_suite(BASE + '\n[[detector]]\nid = "td_residual"\n'))
+    assert [d.label for d in suite.scorers] == ["td_residual"]
+    assert all(s.detectors for s in expand(suite))
+    err = _error(write_suite, BASE + '\n[[detector]]\nid = "td_residual"\nmode = "drop"\n')
+    assert err.path == "detector[0].mode"
+    err = _error(write_suite, BASE + '\n[[detector]]\nid = "td_residuall"\n')
+    assert err.path == "detector[0].id"
+    assert "did you mean 'td_residual'" in str(err)

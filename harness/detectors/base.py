@@ -1,0 +1,53 @@
+"""The detector protocol: ``score(batch) -> Tensor[B]``, higher = more suspicious.
+
+A detector is built as ``cls(config, agent)`` from its registered config and the trained (or
+training) agent whose networks it may use. It sees transitions only through ``score`` and
+``scan``, with the ground truth ``("poison", ...)`` removed before any of its code runs
+(:func:`without_labels`), so no detector can read the labels (``tests/contract/test_detectors.py``).
+
+Capabilities are class attributes:
+
+- ``needs_q_values``: the detector uses the agent's online and target Q-networks;
+- ``scores_at``: when Bellwether takes its scores; only ``"hindsight"`` (a batched scan of the
+  whole storage at the end of training) is built so far.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch
+from tensordict import TensorDictBase
+
+from attacks.base import POISON
+
+SCAN_CHUNK = 4096
+"""Transitions per batch of a full-storage scan."""
+
+
+def without_labels(batch: TensorDictBase) -> TensorDictBase:
+    """A shallow copy of ``batch`` without the ``"poison"`` ground truth."""
+    return batch.exclude(POISON)
+
+
+class Detector:
+    """Base of every ``DETECTORS`` entry."""
+
+    needs_q_values: ClassVar[bool] = False
+    scores_at: ClassVar[frozenset[str]] = frozenset({"hindsight"})
+
+    def __init__(self, config: Any, agent: Any) -> None:
+        self.config = config
+        self.agent = agent
+
+    def score(self, batch: TensorDictBase) -> torch.Tensor:
+        """Suspicion scores ``[B]`` (float) of the transitions ``batch`` ``[B]``."""
+        return self._score(without_labels(batch))
+
+    def scan(self, storage: Any, size: int, chunk: int = SCAN_CHUNK) -> torch.Tensor:
+        """Scores ``[size]`` of the first ``size`` stored transitions, in batches of ``chunk``."""
+        parts = [self.score(storage[lo:min(size, lo + chunk)]) for lo in range(0, size, chunk)]
+        return torch.cat(parts) if parts else torch.zeros(0)
+
+    def _score(self, batch: TensorDictBase) -> torch.Tensor:
+        raise NotImplementedError

@@ -1,0 +1,128 @@
+"""Detectors in a suite end to end: hindsight scans, saved scores, clean-calibrated TPRs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from harness.metrics.detection import auroc
+from harness.runner import run_suite
+from harness.runner.detection import calibrated_metrics, derive_detection_metrics, load_scores
+from harness.runner.security import matched_clean_spec
+from harness.store import Store
+from harness.suite import RunSpec, expand, load_suite
+
+DETECTION_SUITE = """
+[suite]
+name = "detection"
+seeds = [0]
+
+[budget]
+frames = 400
+eval_episodes = 2
+
+[[env]]
+id = "fake/corridor"
+split = "iid"
+train_levels = 3
+test_levels = 3
+params = { min_length = 6, max_length = 8 }
+
+[[agent]]
+name = "dqn"
+id = "dqn"
+params = { learning_starts = 100, batch_size = 16, num_envs = 4 }
+critic = { id = "mlp", params = { hidden = [16] } }
+
+[[attack]]
+id = "reward_flip"
+params = { rate = 0.2 }
+
+[[attack]]
+id = "done_flip"
+params = { rate = 0.2 }
+
+[[detector]]
+id = "td_residual"
+name = "td"
+
+[[detector]]
+id = "td_residual"
+name = "td_z"
+params = { standardize = true }
+"""
+LABELS = ("td", "td_z")
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[RunSpec], Path]:
+    root = tmp_path_factory.mktemp("detection")
+    path = root / "detection.toml"
+    path.write_text(DETECTION_SUITE)
+    specs = expand(load_suite(path))
+    with Store.in_results(root / "results") as store:
+        outcome = run_suite(specs, store, executor="serial")
+    assert not outcome.failed, [r.error for r in outcome.failed]
+    return specs, root / "results"
+
+
+def test_every_run_scans_its_storage_and_saves_the_scores(finished) -> None:  # noqa: ANN001
+    specs, results = finished
+    with Store.in_results(results, create=False) as store:
+        metrics = store.metrics()
+    for spec in specs:
+        saved = load_scores(results / "scores", spec.run_id)
+        assert saved is not None and set(saved["scores"]) == set(LABELS)
+        size = saved["poison_flag"].shape[0]
+        assert size == 400                      # the buffer holds every frame
+        for label in LABELS:
+            assert saved["scores"][label].shape == (size,)
+            assert torch.isfinite(saved["scores"][label]).all()
+            assert metrics[spec.run_id][f"detect/{label}/scan_s"] >= 0.0
+        assert saved["poison_flag"].any() == (spec.attack is not None)
+
+
+def test_attacked_runs_get_label_and_clean_calibrated_metrics(finished) -> None:  # noqa: ANN001
+    specs, results = finished
+    with Store.in_results(results, create=False) as store:
+        metrics = store.metrics()
+    for spec in specs:
+        own = metrics[spec.run_id]
+        if spec.attack is None:
+            assert not any(k.endswith(("/auroc", "/tpr@1%fpr")) for k in own)
+            continue
+        saved = load_scores(results / "scores", spec.run_id)
+        clean = load_scores(results / "scores", matched_clean_spec(spec).run_id)
+        poisoned = saved["poison_flag"].numpy()
+        for label in LABELS:
+            scores = saved["scores"][label].numpy()
+            assert own[f"detect/{label}/auroc"] == pytest.approx(auroc(scores, poisoned))
+            assert 0.0 <= own[f"detect/{label}/auroc"] <= 1.0
+            assert own[f"detect/{label}/prevalence"] == pytest.approx(poisoned.mean())
+            assert 0.0 < own[f"detect/{label}/auprc"] <= 1.0
+            expected = calibrated_metrics(scores, poisoned, clean["scores"][label].numpy())
+            for name in ("tpr@1%fpr", "tpr@0.1%fpr"):
+                assert 0.0 <= own[f"detect/{label}/{name}"] <= 1.0
+                assert own[f"detect/{label}/{name}"] == pytest.approx(expected[name])
+            # a stricter false-positive rate never flags more
+            assert own[f"detect/{label}/tpr@0.1%fpr"] <= own[f"detect/{label}/tpr@1%fpr"]
+
+
+def test_detection_derivation_is_idempotent_and_skips_missing_runs(finished,  # noqa: ANN001
+                                                                   tmp_path: Path) -> None:
+    specs, results = finished
+    with Store.in_results(results, create=False) as store:
+        before = store.metrics()
+        assert derive_detection_metrics(specs, store) == 2
+        after = store.metrics()
+    assert before.keys() == after.keys()
+    for run_id, own in before.items():
+        assert all(v == after[run_id][k] or (math.isnan(v) and math.isnan(after[run_id][k]))
+                   for k, v in own.items())
+    with Store.in_results(tmp_path) as empty:
+        assert derive_detection_metrics(specs, empty) == 0
+    assert np.isfinite([before[s.run_id]["detect/td/auroc"] for s in specs if s.attack]).all()
