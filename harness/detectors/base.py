@@ -50,4 +50,5 @@ class Detector:
         return torch.cat(parts) if parts else torch.zeros(0)
 
     def _score(self, batch: TensorDictBase) -> torch.Tensor:
-        raise NotImplementedError
+        """The family's scores of a batch without labels; every registered detector overrides it."""
+        raise TypeError(f"{type(self).__name__} is a Detector without _score()")
