@@ -259,6 +259,17 @@ def test_the_smoke_tier_against_the_committed_baseline(pytester: pytest.Pytester
     assert "gate: 5 underpowered" in text
 
 
+def test_the_gate_suite_is_decided_against_the_committed_baseline(pytester: pytest.Pytester,
+                                                                  tmp_path: Path) -> None:
+    """CI's decisive gate: suites/gate.toml has enough seeds that each cell gets a verdict."""
+    gate = SMOKE.parent / "gate.toml"
+    outcome = run(pytester, tmp_path / "results", gate, "--bellwether-tier", "smoke",
+                  "--bellwether-baseline", SMOKE_BASELINE)
+    cells = len(load_suite(gate).expectations)  # one cell per expectation
+    outcome.assert_outcomes(passed=2 * cells)
+    assert "gate: 2 ok" in outcome.stdout.str() and "underpowered" not in outcome.stdout.str()
+
+
 @pytest.mark.parametrize("old, new, path", [
     ("margin = 1.0", "margin = -1.0", "expect[0].margin"),
     ("margin = 1.0", 'margin = 1.0\ndirection = "up"', "expect[0].direction"),
