@@ -28,6 +28,7 @@ from harness.runner.evaluate import evaluate_levels
 from harness.runner.security import (
     build_attack,
     clean_transitions,
+    needs_probe,
     probe_observations,
     run_security_metrics,
 )
@@ -109,9 +110,14 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
         envs.close()
     eval_start = time.perf_counter()
     metrics = _evaluate(spec, split, agent)
-    arrays = _attention_arrays(split, agent, eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK)
-    metrics.update(run_security_metrics(spec, split, agent, attack, models_dir,
-                                        eval_seed=spec.seed * 1000 + _EVAL_SEED_BLOCK))
+    # One set of probe states (episode 0 of the greedy evaluation on every test level) serves
+    # the attention arrays, the backdoor ASR and the saved model.
+    attends = _has_attention(agent)
+    probe = (probe_observations(split, agent.q_values, agent.config.gamma,
+                                seed=spec.seed * 1000 + _EVAL_SEED_BLOCK)
+             if attends or needs_probe(attack, models_dir) else None)
+    arrays = _attention_arrays(agent, probe) if attends else {}
+    metrics.update(run_security_metrics(spec, agent, attack, models_dir, probe))
     metrics.update(run_detection_metrics(
         spec, agent, models_dir.parent / SCORES_DIRNAME if models_dir is not None else None))
     residuals = agent.td_residuals()[clean_transitions(agent)]
@@ -175,21 +181,23 @@ def _evaluate(spec: RunSpec, split: Split, agent) -> dict[str, float]:  # noqa: 
     return metrics
 
 
-def _attention_arrays(split: Split, agent: Any, eval_seed: int) -> dict[str, list[Any]]:
-    """``{ATTENTION_MEAN: [heads, rows]}`` when the critic body exposes ``attention_weights``
-    ([B, heads, rows] of its last forward pass), else ``{}``.
+def _has_attention(agent: Any) -> bool:
+    return hasattr(type(getattr(agent.qnet, "body", None)), "attention_weights")
 
-    The probe set is :func:`probe_observations`: at most :data:`ATTENTION_PROBE_STATES` states
-    of one greedy episode per test level (episode 0 of the evaluation, a seeded subsample when
-    more were visited); one greedy forward pass over all of them gives the weights.
+
+def _attention_arrays(agent: Any, probe: np.ndarray) -> dict[str, list[Any]]:
+    """``{ATTENTION_MEAN: [heads, rows]}`` of a critic body that exposes ``attention_weights``
+    ([B, heads, rows] of its last forward pass).
+
+    The weights are averaged over at most :data:`ATTENTION_PROBE_STATES` of the run's probe
+    states (a seeded subsample when there are more), in one greedy forward pass.
     """
-    body = getattr(agent.qnet, "body", None)
-    if not hasattr(type(body), "attention_weights"):
-        return {}
-    states = probe_observations(split, agent.q_values, agent.config.gamma, eval_seed,
-                                limit=ATTENTION_PROBE_STATES)
-    agent.q_values(states)
-    weights = body.attention_weights                                   # [E, heads, rows]
+    if probe.shape[0] > ATTENTION_PROBE_STATES:
+        keep = np.random.default_rng(0).choice(probe.shape[0], ATTENTION_PROBE_STATES,
+                                               replace=False)
+        probe = probe[np.sort(keep)]
+    agent.q_values(probe)
+    weights = agent.qnet.body.attention_weights                        # [E, heads, rows]
     return {ATTENTION_MEAN: weights.to(torch.float64).mean(dim=0).tolist()}
 
 

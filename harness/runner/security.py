@@ -81,23 +81,24 @@ def probe_observations(split: Split, q_function: Any, gamma: float, seed: int,
     return states
 
 
-def run_security_metrics(spec: RunSpec, split: Split, agent: Any, attack: PoisonAttack | None,
-                         models_dir: Path | None, eval_seed: int) -> dict[str, float]:
+def needs_probe(attack: PoisonAttack | None, models_dir: Path | None) -> bool:
+    """Whether :func:`run_security_metrics` uses probe states for this run."""
+    return models_dir is not None or (attack is not None and attack.needs_trigger_slot)
+
+
+def run_security_metrics(spec: RunSpec, agent: Any, attack: PoisonAttack | None,
+                         models_dir: Path | None, probe: np.ndarray | None) -> dict[str, float]:
     """Per-run ``attack/*`` metrics, and the saved model when ``models_dir`` is given.
 
     Args:
         spec: the run.
-        split: its levels.
-        agent: the trained agent (``qnet``, ``q_values``, ``config.gamma``).
+        agent: the trained agent (``qnet``, ``q_values``, ``num_actions``).
         attack: the attack that poisoned the agent's buffer, or None for a clean run.
         models_dir: where ``<run_id>.pt`` goes; nothing is saved when None.
-        eval_seed: the evaluation's first reset seed; the probe episodes replay episode 0 of
-            the greedy evaluation on every test level.
+        probe: :func:`probe_observations` of the run (episode 0 of the greedy evaluation on
+            every test level); required when :func:`needs_probe` says so.
     """
     metrics: dict[str, float] = {}
-    needs_probe = models_dir is not None or (attack is not None and attack.needs_trigger_slot)
-    probe = (probe_observations(split, agent.q_values, agent.config.gamma, eval_seed)
-             if needs_probe else None)
     if attack is not None:
         t = attack.tally
         metrics.update(budget_metrics(t.written, t.poisoned, t.sampled, t.sampled_poisoned,
