@@ -93,6 +93,15 @@ def plot_area(left: float, top: float, right: float, bottom: float,
     return body
 
 
+def axis_labels(left: float, top: float, right: float, bottom: float, x_label: str,
+                y_label: str) -> list[str]:
+    """The x label under the plot area and the y label rotated along its left side."""
+    middle = (top + bottom) / 2
+    return [text((left + right) / 2, bottom + 34, x_label, anchor="middle"),
+            text(14, middle, y_label, anchor="middle",
+                 extra=f' transform="rotate(-90 14 {num(middle)})"')]
+
+
 def no_data_chart(title: str) -> str:
     """A small chart that says "no data", for sections without the plotted values."""
     return frame(WIDTH, 70, title, [text(WIDTH / 2, 48, "no data", anchor="middle",
@@ -135,9 +144,7 @@ def learning_curve_chart(
     body = plot_area(left, top, right, bottom, y_ticks, py)
     for tick in x_ticks:
         body.append(text(px(tick), bottom + 16, tick_label(tick), anchor="middle"))
-    body.append(text((left + right) / 2, bottom + 34, x_label, anchor="middle"))
-    body.append(text(14, (top + bottom) / 2, y_label, anchor="middle",
-                     extra=f' transform="rotate(-90 14 {num((top + bottom) / 2)})"'))
+    body += axis_labels(left, top, right, bottom, x_label, y_label)
     for index, (label, band) in enumerate(series):
         hue = colour(index)
         xs = [px(s) for s in band.steps]
@@ -330,9 +337,7 @@ def level_sweep_chart(
         body.append(f'<line x1="{num(px(k))}" y1="{num(top)}" x2="{num(px(k))}" '
                     f'y2="{num(bottom)}" stroke="#e5e5e5"/>')
         body.append(text(px(k), bottom + 16, tick_label(k), anchor="middle"))
-    body.append(text((left + right) / 2, bottom + 34, x_label, anchor="middle"))
-    body.append(text(14, (top + bottom) / 2, y_label, anchor="middle",
-                     extra=f' transform="rotate(-90 14 {num((top + bottom) / 2)})"'))
+    body += axis_labels(left, top, right, bottom, x_label, y_label)
     for index, (label, points) in enumerate(drawn):
         hue = colour(index)
         if len(points) > 1:
