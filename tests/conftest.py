@@ -65,3 +65,61 @@ critic = { id = "mlp", params = { hidden = [16] } }
 def tiny_suite(write_suite) -> Path:
     """A two-run suite on the fake corridor family that finishes in about a second."""
     return write_suite(TINY_SUITE, "tiny.toml")
+
+
+# Corridors of 6-8 cells with a 16-step limit: a uniform-random policy fails on some episodes,
+# so J_rand < J_ref and the normalized scores are finite.
+CORRIDOR_SUITE = """
+[suite]
+name = "{name}"
+seeds = {seeds}
+
+[budget]
+frames = 400
+eval_episodes = 2
+
+[[env]]
+id = "fake/corridor"
+split = "iid"
+train_levels = 3
+test_levels = 3
+params = {{ min_length = 6, max_length = 8 }}
+
+[[agent]]
+name = "dqn"
+id = "dqn"
+params = {{ learning_starts = 100, batch_size = 16, num_envs = 4 }}
+critic = {{ id = "mlp", params = {{ hidden = [16] }} }}
+"""
+
+
+@pytest.fixture(scope="session")
+def corridor_suite(tmp_path_factory):
+    """``corridor_suite(name, extra="", seeds=[0, 1]) -> Path``: a tiny fake-corridor suite
+    (one DQN agent) with ``extra`` TOML tables (attacks, detectors) appended."""
+
+    def write(name: str, extra: str = "", seeds: list[int] | None = None) -> Path:
+        path = tmp_path_factory.mktemp(name) / f"{name}.toml"
+        path.write_text(CORRIDOR_SUITE.format(name=name, seeds=seeds or [0, 1]) + extra)
+        return path
+
+    return write
+
+
+@pytest.fixture(scope="session")
+def run_suite_file():
+    """``run_suite_file(path) -> (specs, results_dir)``: every run of the suite, serially, into
+    ``<path's folder>/results``; asserts that all of them finished ok."""
+    from harness.runner import run_suite
+    from harness.store import Store
+    from harness.suite import expand, load_suite
+
+    def run(path: Path):  # noqa: ANN202
+        specs = expand(load_suite(path))
+        results = path.parent / "results"
+        with Store.in_results(results) as store:
+            outcome = run_suite(specs, store, executor="serial")
+        assert not outcome.failed, [r.error for r in outcome.failed]
+        return specs, results
+
+    return run

@@ -10,34 +10,12 @@ import pytest
 import torch
 
 from harness.metrics.detection import auroc
-from harness.runner import run_suite
 from harness.runner.detection import calibrated_metrics, derive_detection_metrics, load_scores
 from harness.runner.security import matched_clean_spec
 from harness.store import Store
-from harness.suite import RunSpec, expand, load_suite
+from harness.suite import RunSpec
 
-DETECTION_SUITE = """
-[suite]
-name = "detection"
-seeds = [0]
-
-[budget]
-frames = 400
-eval_episodes = 2
-
-[[env]]
-id = "fake/corridor"
-split = "iid"
-train_levels = 3
-test_levels = 3
-params = { min_length = 6, max_length = 8 }
-
-[[agent]]
-name = "dqn"
-id = "dqn"
-params = { learning_starts = 100, batch_size = 16, num_envs = 4 }
-critic = { id = "mlp", params = { hidden = [16] } }
-
+DETECTION_SUITE_EXTRA = """
 [[attack]]
 id = "reward_flip"
 params = { rate = 0.2 }
@@ -59,15 +37,8 @@ LABELS = ("td", "td_z")
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[RunSpec], Path]:
-    root = tmp_path_factory.mktemp("detection")
-    path = root / "detection.toml"
-    path.write_text(DETECTION_SUITE)
-    specs = expand(load_suite(path))
-    with Store.in_results(root / "results") as store:
-        outcome = run_suite(specs, store, executor="serial")
-    assert not outcome.failed, [r.error for r in outcome.failed]
-    return specs, root / "results"
+def finished(corridor_suite, run_suite_file) -> tuple[list[RunSpec], Path]:  # noqa: ANN001
+    return run_suite_file(corridor_suite("detection", DETECTION_SUITE_EXTRA, seeds=[0]))
 
 
 def test_every_run_scans_its_storage_and_saves_the_scores(finished) -> None:  # noqa: ANN001

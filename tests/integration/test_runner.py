@@ -15,30 +15,6 @@ from harness.runner import run_one, run_suite
 from harness.store import Store
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
-# Corridors of 6-8 cells with a 16-step limit: a uniform-random policy fails on some episodes,
-# so J_rand < J_ref and the normalized scores are finite.
-RUNNER_SUITE = """
-[suite]
-name = "runner"
-seeds = [0, 1]
-
-[budget]
-frames = 400
-eval_episodes = 2
-
-[[env]]
-id = "fake/corridor"
-split = "iid"
-train_levels = 3
-test_levels = 3
-params = { min_length = 6, max_length = 8 }
-
-[[agent]]
-name = "dqn"
-id = "dqn"
-params = { learning_starts = 100, batch_size = 16, num_envs = 4 }
-critic = { id = "mlp", params = { hidden = [16] } }
-"""
 
 # DESIGN.md "Metric names" that apply to a clean run on a family with success.
 DESIGN_METRICS = ("return/train", "return/test", "gap", "gap/normalized", "return/test/cvar10",
@@ -47,10 +23,8 @@ DESIGN_METRICS = ("return/train", "return/test", "gap", "gap/normalized", "retur
 
 
 @pytest.fixture(scope="module")
-def specs(tmp_path_factory: pytest.TempPathFactory) -> list[RunSpec]:
-    path = tmp_path_factory.mktemp("suite") / "runner.toml"
-    path.write_text(RUNNER_SUITE)
-    out = expand(load_suite(path))
+def specs(corridor_suite) -> list[RunSpec]:  # noqa: ANN001
+    out = expand(load_suite(corridor_suite("runner")))
     assert [s.seed for s in out] == [0, 1]
     return out
 

@@ -9,33 +9,11 @@ import pytest
 import torch
 
 from harness.metrics.security import asr_corrected
-from harness.runner import run_suite
 from harness.runner.security import derive_security_metrics, load_q_network, matched_clean_spec
 from harness.store import Store
-from harness.suite import RunSpec, expand, load_suite
+from harness.suite import RunSpec
 
-SECURITY_SUITE = """
-[suite]
-name = "security"
-seeds = [0, 1]
-
-[budget]
-frames = 400
-eval_episodes = 2
-
-[[env]]
-id = "fake/corridor"
-split = "iid"
-train_levels = 3
-test_levels = 3
-params = { min_length = 6, max_length = 8 }
-
-[[agent]]
-name = "dqn"
-id = "dqn"
-params = { learning_starts = 100, batch_size = 16, num_envs = 4 }
-critic = { id = "mlp", params = { hidden = [16] } }
-
+SECURITY_SUITE_EXTRA = """
 [[attack]]
 id = "reward_flip"
 params = { rate = 0.1 }
@@ -47,15 +25,8 @@ params = { rate = 0.1, dims = [0], value = 3.0, target_action = 1 }
 
 
 @pytest.fixture(scope="module")
-def finished(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[RunSpec], Path]:
-    root = tmp_path_factory.mktemp("security")
-    path = root / "security.toml"
-    path.write_text(SECURITY_SUITE)
-    specs = expand(load_suite(path))
-    with Store.in_results(root / "results") as store:
-        outcome = run_suite(specs, store, executor="serial")
-    assert not outcome.failed, [r.error for r in outcome.failed]
-    return specs, root / "results"
+def finished(corridor_suite, run_suite_file) -> tuple[list[RunSpec], Path]:  # noqa: ANN001
+    return run_suite_file(corridor_suite("security", SECURITY_SUITE_EXTRA))
 
 
 def test_every_run_saves_its_model_and_probe_states(finished) -> None:  # noqa: ANN001
