@@ -25,7 +25,7 @@ from harness.gate import gate_cell
 from harness.runner import run_suite
 from harness.runner.executors import quiet_torchrl
 from harness.store import Store
-from harness.suite import Suite, expand, load_suite
+from harness.suite import RunSpec, Suite, expand, load_suite
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,6 +36,17 @@ def reseeded(suite: Suite, seeds: list[int]) -> Suite:
     model = suite.model.model_copy(update={"suite": section})
     return Suite(model, suite.file, suite.envs, suite.agents, suite.attacks, suite.scorers,
                  suite.defenses)
+
+
+def gated_specs(specs: list[RunSpec], suite: Suite) -> list[RunSpec]:
+    """The specs of the cells some expectation names (the gate looks at nothing else)."""
+    def labels(spec: RunSpec) -> dict[str, str]:
+        return {"env": spec.env.label, "agent": spec.agent.label, "attack": spec.attack_label,
+                "defense": spec.defense_label}
+
+    return [spec for spec in specs
+            if any(all(labels(spec)[k] == v for k, v in e.where.items())
+                   for e in suite.expectations)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                      f"({2 * args.seeds})")
     quiet_torchrl()
     suite = reseeded(load_suite(args.suite), list(range(args.pool)))
-    specs = expand(suite, args.tier)
+    specs = gated_specs(expand(suite, args.tier), suite)
     with Store.in_results(args.results) as store:
         outcome = run_suite(specs, store, executor=args.executor, workers=args.workers)
         runs = collect_runs(specs, store)
