@@ -116,6 +116,8 @@ class PoisonAttack(Transform):
 
     family: ClassVar[str]
     fields: ClassVar[tuple[NestedKey, ...]]
+    # what poisoning changes, for exact resume (harness/checkpoint.py)
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("generator", "tally", "_credit")
     needs_trigger_slot: ClassVar[bool] = False
     needs_surrogate: ClassVar[bool] = False
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete", "continuous"})

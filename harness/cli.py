@@ -91,6 +91,10 @@ def _add_execution_options(parser: argparse.ArgumentParser) -> None:
                        help="Ray cluster to connect to (ray; default: start a local instance)")
     group.add_argument("--cpus-per-run", type=float, default=None, metavar="CPUS",
                        help="CPUs each Ray task asks for (ray; default: 1)")
+    group.add_argument("--checkpoint-every", type=int, default=None, metavar="FRAMES",
+                       help="save each run's training state every FRAMES frames under "
+                            "RESULTS/checkpoints/; an unfinished run resumes from its "
+                            "checkpoint exactly (0: never; default: 10000)")
 
 
 def _execution_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -106,6 +110,11 @@ def _execution_options(args: argparse.Namespace) -> dict[str, Any]:
         raise _OptionError(f"--workers: given {args.workers}; allowed: an integer >= 1")
     options: dict[str, Any] = {"executor": executor, "workers": args.workers,
                                "retries": DEFAULT_RETRIES}
+    if args.checkpoint_every is not None:
+        if args.checkpoint_every < 0:
+            raise _OptionError(f"--checkpoint-every: given {args.checkpoint_every}; allowed: "
+                               "frames >= 0 (0: never)")
+        options["checkpoint_every"] = args.checkpoint_every
     if args.run_timeout_s is not None:
         if not (math.isfinite(args.run_timeout_s) and args.run_timeout_s > 0):
             raise _OptionError(f"--run-timeout-s: given {args.run_timeout_s:g}; allowed: "

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 TIER_CHOICES = ("smoke", "sanity", "full")
-EXECUTOR_CHOICES = ("serial", "process")
+EXECUTOR_CHOICES = ("serial", "process", "ray")
 UNDERPOWERED_CHOICES = ("skip", "fail")
 
 
@@ -63,6 +63,7 @@ class BellwetherState:
         self.results = root / opt.bellwether_results
         self.executor: str = opt.bellwether_executor
         self.workers: int | None = opt.bellwether_workers
+        self.checkpoint_every: int | None = opt.bellwether_checkpoint_every
         self.underpowered: str = opt.bellwether_underpowered
         self.baseline_path = root / opt.bellwether_baseline if opt.bellwether_baseline else None
         self.save_path = (root / opt.bellwether_save_baseline
@@ -114,7 +115,10 @@ class BellwetherState:
         from harness.runner.executors import quiet_torchrl
 
         quiet_torchrl()
-        outcome = run_suite(specs, self.store, executor=self.executor, workers=self.workers)
+        extra = ({} if self.checkpoint_every is None
+                 else {"checkpoint_every": self.checkpoint_every})
+        outcome = run_suite(specs, self.store, executor=self.executor, workers=self.workers,
+                            **extra)
         log.info("bellwether: %s", outcome.summary())
         return outcome, collect_runs(specs, self.store)
 
@@ -162,7 +166,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group.addoption("--bellwether-executor", choices=EXECUTOR_CHOICES, default="serial",
                     help="where runs execute (default: serial, in the pytest process)")
     group.addoption("--bellwether-workers", type=int, default=None, metavar="N",
-                    help="parallel runs for --bellwether-executor process")
+                    help="parallel runs for --bellwether-executor process; CPUs of the local "
+                         "Ray instance for ray")
+    group.addoption("--bellwether-checkpoint-every", type=int, default=None, metavar="FRAMES",
+                    help="frames between a run's checkpoints; an unfinished run resumes from "
+                         "its checkpoint (0: never; default: bellwether run's, 10000)")
     group.addoption("--bellwether-underpowered", choices=UNDERPOWERED_CHOICES, default="skip",
                     help="an underpowered gate cell is skipped with its reason, or fails "
                          "(default: skip)")

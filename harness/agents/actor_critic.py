@@ -43,6 +43,7 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 
 from harness.agents.dqn import DivergedError, TrainStats, train_in_chunks
+from harness.checkpoint import Checkpointer
 from harness.errors import ConfigError
 from harness.registry import ComponentConfig
 from harness.regularizers import Regularizer
@@ -139,6 +140,11 @@ class ActorCriticAgent(ABC):
 
     action_kinds: ClassVar[frozenset[str]] = frozenset({"continuous"})
     check_components = staticmethod(reject_regularizers)
+    # what training changes, for exact resume (harness/checkpoint.py); subclasses add their
+    # optimizers
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = (
+        "loss", "target_updater", "_rng", "buffer", "attack", "monitor", "updates_done",
+        "_frames_seen")
 
     config: ActorCriticConfig
     loss: LossModule
@@ -166,6 +172,7 @@ class ActorCriticAgent(ABC):
         self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
                                              batch_size=config.batch_size)
         self.updates_done = 0
+        self.attack: Transform | None = None
         self.monitor: Any = None
         self._frames_seen = 0
 
@@ -277,6 +284,7 @@ class ActorCriticAgent(ABC):
         bind = getattr(attack, "bind", None)
         if bind is not None:
             bind(self._surrogate, self.config.gamma)
+        self.attack = attack
         self.buffer.append_transform(attack)
 
     def attach_monitor(self, monitor: Any) -> None:
@@ -369,7 +377,8 @@ class ActorCriticAgent(ABC):
         """Agent-specific learning curves (e.g. SAC's α)."""
 
     def train(self, envs: gym.vector.VectorEnv, *, seed: int,
-              progress: ProgressFn | None = None, curve_points: int = 100) -> TrainStats:
+              progress: ProgressFn | None = None, curve_points: int = 100,
+              checkpointer: Checkpointer | None = None) -> TrainStats:
         """Collect ``total_frames`` frames from ``envs`` and learn from the buffer with DQN's
         chunked loop (``harness.agents.dqn.train_in_chunks``).
 
@@ -378,6 +387,7 @@ class ActorCriticAgent(ABC):
             seed: seeds the envs' resets.
             progress: called with the frame count about every 1% of the budget.
             curve_points: about how many points each learning curve gets.
+            checkpointer: resumes from and saves checkpoints (``harness.checkpoint``).
         """
         return train_in_chunks(self, envs, seed=seed, progress=progress,
-                               curve_points=curve_points)
+                               curve_points=curve_points, checkpointer=checkpointer)

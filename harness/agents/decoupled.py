@@ -33,7 +33,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 
@@ -219,16 +218,9 @@ class DecoupledDQNAgent(DQNAgent):
         return self.bin_values[index]
 
     def _surrogate(self, observation: torch.Tensor) -> torch.Tensor:
-        """The attacker's surrogate Q [N, 1] (``attacks.base.QFunction``)."""
+        """The attacker's surrogate Q [N, 1] (``attacks.base.QFunction``): the joint value
+        of the greedy action (:meth:`q_values`)."""
         return torch.from_numpy(self.q_values(observation.numpy()))
-
-    def attach_attack(self, attack: Transform) -> None:
-        """Poison every buffer write with ``attack``, as DQN does; the surrogate Q is the
-        joint value of the greedy action (:meth:`q_values`)."""
-        bind = getattr(attack, "bind", None)
-        if bind is not None:
-            bind(self._surrogate, self.config.gamma)
-        self.buffer.append_transform(attack)
 
 
 CONTINUOUS_COUNTERPARTS: dict[type, type] = {DQNAgent: DecoupledDQNAgent}

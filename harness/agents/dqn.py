@@ -32,6 +32,7 @@ from torchrl.envs.transforms import MultiStepTransform, Transform
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 
+from harness.checkpoint import Checkpointer, CheckpointError, LoopState
 from harness.critics import build_q_network
 from harness.registry import AGENTS, ComponentConfig
 from harness.regularizers import Regularizer, RegularizerStack, check_regularizers
@@ -106,6 +107,11 @@ class DQNAgent:
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete", "continuous"})
     # the suite validator's hook: regularizers that cannot apply to the critic are ConfigErrors
     check_components = staticmethod(check_regularizers)
+    # what training changes, for exact resume (harness/checkpoint.py); the loss holds the
+    # online and the target parameters, the buffer its storage, sampler and writer
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = (
+        "loss", "optimizer", "target_updater", "_rng", "regularizers", "buffer", "_multi_step",
+        "attack", "monitor", "updates_done", "_frames_seen")
 
     def __init__(self, config: DQNConfig, body: nn.Module, observation_shape: tuple[int, ...],
                  num_actions: int, *, total_frames: int, seed: int,
@@ -133,6 +139,7 @@ class DQNAgent:
                                                done_keys=[])
                             if config.n_step > 1 else None)
         self.updates_done = 0
+        self.attack: Transform | None = None
         self.monitor: TransitionMonitor | None = None
         self._frames_seen = 0
 
@@ -156,11 +163,17 @@ class DQNAgent:
     def attach_attack(self, attack: Transform) -> None:
         """Poison every buffer write with ``attack``, a TorchRL ``Transform`` whose ``inv``
         runs in ``ReplayBuffer.extend`` (``attacks.base.PoisonAttack``). The attacker's
-        surrogate Q is this agent's online network, read without gradients."""
+        surrogate Q is :meth:`_surrogate`, read without gradients."""
         bind = getattr(attack, "bind", None)
         if bind is not None:
-            bind(self.qnet, self.config.gamma)
+            bind(self._surrogate, self.config.gamma)
+        self.attack = attack
         self.buffer.append_transform(attack)
+
+    def _surrogate(self, observation: torch.Tensor) -> torch.Tensor:
+        """The attacker's surrogate Q [N, A] (``attacks.base.QFunction``): the online
+        network."""
+        return self.qnet(observation)
 
     def attach_monitor(self, monitor: TransitionMonitor) -> None:
         """Show every written and every sampled batch to ``monitor`` (online detectors and a
@@ -281,7 +294,8 @@ class DQNAgent:
         """Agent-specific learning curves; DQN has none beyond the loop's."""
 
     def train(self, envs: gym.vector.VectorEnv, *, seed: int,
-              progress: ProgressFn | None = None, curve_points: int = 100) -> TrainStats:
+              progress: ProgressFn | None = None, curve_points: int = 100,
+              checkpointer: Checkpointer | None = None) -> TrainStats:
         """Collect ``total_frames`` frames from ``envs`` and learn from the buffer
         (:func:`train_in_chunks`).
 
@@ -291,9 +305,10 @@ class DQNAgent:
             seed: seeds the envs' resets.
             progress: called with the frame count about every 1% of the budget.
             curve_points: about how many points each learning curve gets.
+            checkpointer: resumes from and saves checkpoints (``harness.checkpoint``).
         """
         stats = train_in_chunks(self, envs, seed=seed, progress=progress,
-                                curve_points=curve_points)
+                                curve_points=curve_points, checkpointer=checkpointer)
         stats.regularizer_s = self.regularizers.seconds
         return stats
 
@@ -366,7 +381,8 @@ class _Chunk:
 
 
 def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
-                    progress: ProgressFn | None = None, curve_points: int = 100) -> TrainStats:
+                    progress: ProgressFn | None = None, curve_points: int = 100,
+                    checkpointer: Checkpointer | None = None) -> TrainStats:
     """The training loop of every agent: collect ``agent.total_frames`` frames, learn.
 
     Frames are collected in chunks of ``collect_frames``, written to the buffer in one
@@ -377,39 +393,49 @@ def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
     ``extra_curves``.
 
     Args:
-        agent: the agent that acts and learns.
+        agent: the agent that acts and learns; with a checkpointer it declares
+            ``checkpoint_attrs`` (``harness.checkpoint``).
         envs: a vector env with ``autoreset_mode=SAME_STEP`` (final observations in
             ``info["final_obs"]``).
         seed: seeds the envs' resets.
         progress: called with the frame count about every 1% of the budget.
         curve_points: about how many points each learning curve gets.
+        checkpointer: when given, training resumes from its checkpoint if there is one
+            (the envs replay the recorded actions) and saves one at its interval.
+
+    Raises:
+        CheckpointError: a checkpoint that cannot be used, or envs that do not replay to it.
     """
     c = agent.config
     total = agent.total_frames
-    stats = TrainStats()
     num_envs = envs.num_envs
     chunk = _Chunk(max(1, c.collect_frames // num_envs), num_envs, envs)
     curve_every = max(num_envs, total // curve_points)
-    next_curve = curve_every
-    window_returns: list[float] = []
-    window_losses: list[float] = []
-    episode_return = np.zeros(num_envs)
     obs, _ = envs.reset(seed=seed)
-    frames = 0
-    start = time.perf_counter()
+    loop = checkpointer.load(agent) if checkpointer is not None else None
+    if loop is None:
+        loop = LoopState(next_curve=curve_every, episode_return=np.zeros(num_envs))
+    else:
+        obs = _replay(envs, loop)
+    record_actions = checkpointer is not None and checkpointer.every_frames > 0
+    frames = loop.frames
+    episode_return = loop.episode_return
+    start = time.perf_counter() - loop.train_s
     while frames < total:
         steps = min(chunk.steps, -(-(total - frames) // num_envs))
         for t in range(steps):
             actions = agent.act(obs, frames)
             next_obs, reward, terminated, truncated, info = envs.step(actions)
+            if record_actions:
+                loop.actions.append(np.asarray(actions).copy())
             done = terminated | truncated
             chunk.put(t, obs, actions, reward, next_obs, terminated, truncated)
             for i in np.flatnonzero(done):
                 chunk.next_obs[t, i] = info["final_obs"][i]
             episode_return += reward
             for i in np.flatnonzero(done):
-                window_returns.append(float(episode_return[i]))
-                stats.episode_returns.append(float(episode_return[i]))
+                loop.window_returns.append(float(episode_return[i]))
+                loop.episode_returns.append(float(episode_return[i]))
                 episode_return[i] = 0.0
             obs = next_obs
             frames += num_envs
@@ -419,20 +445,37 @@ def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
             due = (frames - c.learning_starts) // c.train_every_frames + 1 - agent.updates_done
             agent.before_updates(frames)
             for _ in range(max(0, due)):
-                window_losses.append(agent.update())
+                loop.window_losses.append(agent.update())
         agent.after_chunk(frames)
-        if frames >= next_curve or frames >= total:
-            _append_curve(stats.curves, frames, window_returns, window_losses,
+        if frames >= loop.next_curve or frames >= total:
+            _append_curve(loop.curves, frames, loop.window_returns, loop.window_losses,
                           agent.exploration(frames))
-            agent.extra_curves(stats.curves, frames)
-            window_returns, window_losses = [], []
-            next_curve += curve_every
+            agent.extra_curves(loop.curves, frames)
+            loop.window_returns, loop.window_losses = [], []
+            loop.next_curve += curve_every
             if progress is not None:
                 progress(frames)
-    stats.frames = frames
-    stats.updates = agent.updates_done
-    stats.train_s = time.perf_counter() - start
-    return stats
+        if checkpointer is not None and frames < total and checkpointer.due(frames):
+            loop.frames, loop.observation = frames, obs
+            loop.train_s = time.perf_counter() - start
+            checkpointer.save(agent, loop)
+    return TrainStats(frames=frames, updates=agent.updates_done,
+                      train_s=time.perf_counter() - start,
+                      episode_returns=loop.episode_returns, curves=loop.curves)
+
+
+def _replay(envs: gym.vector.VectorEnv, loop: LoopState) -> np.ndarray:
+    """Step the freshly reset ``envs`` through the checkpoint's actions; the observation
+    they reach must be the checkpoint's."""
+    obs = None
+    for actions in loop.actions:
+        obs, *_ = envs.step(actions)
+    if obs is None or loop.observation is None or not np.array_equal(obs, loop.observation):
+        raise CheckpointError(
+            f"the envs did not replay to the checkpointed state after {len(loop.actions)} "
+            "vector steps: the env is not deterministic given its seed, so this run cannot "
+            "resume exactly; delete its checkpoint to run it again from frame 0")
+    return obs
 
 
 def _append_curve(curves: list[tuple[int, str, float]], frame: int, returns: list[float],

@@ -8,7 +8,7 @@ TanhNormal's deterministic action tanh(loc) (TorchRL's ``ExplorationType.DETERMI
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import torch
 from pydantic import Field
@@ -50,6 +50,8 @@ class SACAgent(ActorCriticAgent):
 
     config: SACConfig
     loss: SACLoss
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = (*ActorCriticAgent.checkpoint_attrs,
+                                                   "optimizer")
 
     def _build_actor(self) -> ProbabilisticActor:
         net = nn.Sequential(build_actor_mlp(self.observation_shape, self.config.actor_hidden,

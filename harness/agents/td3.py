@@ -8,7 +8,7 @@ actor's action (clipped to the box). Shared machinery is in ``harness.agents.act
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, ClassVar
 
 import torch
 from pydantic import Field
@@ -50,6 +50,8 @@ class TD3Agent(ActorCriticAgent):
 
     config: TD3Config
     loss: TD3Loss
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = (*ActorCriticAgent.checkpoint_attrs,
+                                                   "critic_optimizer", "actor_optimizer")
 
     def _build_actor(self) -> Actor:
         net = nn.Sequential(build_actor_mlp(self.observation_shape, self.config.actor_hidden,

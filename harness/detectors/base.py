@@ -43,6 +43,8 @@ class Detector:
     """Base of every ``DETECTORS`` entry."""
 
     needs_q_values: ClassVar[bool] = False
+    # what online learning changes, for exact resume (harness/checkpoint.py)
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ()
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete", "continuous"})
     scores_at: ClassVar[frozenset[str]] = frozenset({"write", "sample", "hindsight"})
 

@@ -163,6 +163,8 @@ class EnsembleDetector(Detector):
 
     needs_q_values: ClassVar[bool] = True
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete"})
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = (
+        "heads", "optimizer", "steps", "trained_rows", "_sampled", "_generator")
 
     def __init__(self, config: EnsembleConfig, agent: Any) -> None:
         super().__init__(config, agent)

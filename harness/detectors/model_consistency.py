@@ -104,6 +104,8 @@ class RunningMoments:
     """Per-feature running mean and variance of batches ``[B, F]`` (float64; Chan et al.'s
     pairwise update). Before any batch the mean is 0 and the std 1."""
 
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("count", "mean", "_m2")
+
     def __init__(self, features: int) -> None:
         self.count = 0
         self.mean = torch.zeros(features, dtype=torch.float64)
@@ -146,6 +148,9 @@ class ModelConsistencyDetector(Detector):
 
     needs_q_values: ClassVar[bool] = False
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete"})
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = (
+        "observations", "rewards", "models", "optimizer", "steps", "trained_rows", "_sampled",
+        "_generator")
 
     def __init__(self, config: ModelConsistencyConfig, agent: Any) -> None:
         super().__init__(config, agent)

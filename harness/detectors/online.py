@@ -35,7 +35,7 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -65,6 +65,8 @@ def modified_z(scores: torch.Tensor) -> torch.Tensor:
 class DefenseRule:
     """A detector used as a defense: what to do with the transitions it flags."""
 
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("detector",)
+
     label: str
     detector: Detector
     mode: Literal["drop", "downweight"]
@@ -83,6 +85,8 @@ class DefenseRule:
 class _Grow:
     """A 1-d numpy array that grows by doubling; ``view()`` is the filled part."""
 
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("data",)
+
     def __init__(self, dtype: Any, fill: Any) -> None:
         self.data = np.full(1024, fill, dtype=dtype)
         self.fill = fill
@@ -96,6 +100,8 @@ class _Grow:
 
 class _DetectorTrace:
     """What one detector's online scores left: pre-use maxima and record events."""
+
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("pre_use", "running_max", "events", "seconds")
 
     def __init__(self) -> None:
         self.pre_use = _Grow(np.float32, np.nan)
@@ -143,6 +149,10 @@ class TransitionMonitor:
         capacity: the replay storage's capacity (slots).
         defense: the run's defense, or None.
     """
+
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = (
+        "detectors", "defense", "_slot_serial", "_count", "_write_frame", "_first_use",
+        "_poisoned", "_traces", "defense_seconds", "_defense_counts")
 
     def __init__(self, detectors: Mapping[str, Detector], capacity: int,
                  defense: DefenseRule | None = None) -> None:

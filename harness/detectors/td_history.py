@@ -90,6 +90,7 @@ class TDHistoryDetector(Detector):
     """Per-slot EMA of |TD residual| across updates (initialised at write, updated per sample)."""
 
     needs_q_values: ClassVar[bool] = True
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("history",)
 
     def __init__(self, config: TDHistoryConfig, agent: Any) -> None:
         super().__init__(config, agent)

@@ -47,6 +47,8 @@ class AugmentationConfig(ComponentConfig):
 class RunningMoments:
     """Per-feature running mean and variance over batches [B, *features] (float64)."""
 
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("count", "mean", "_m2")
+
     def __init__(self) -> None:
         self.count = 0
         self.mean: torch.Tensor | None = None
@@ -79,6 +81,7 @@ class AugmentationRegularizer(Regularizer):
 
     # Flat vectors only: entity rows carry presence flags that noise or mixing would corrupt.
     applies_to: ClassVar[frozenset[str]] = FLAT_CRITICS
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("moments",)
 
     def __init__(self, config: AugmentationConfig) -> None:
         super().__init__(config)

@@ -65,6 +65,8 @@ class Regularizer:
     """
 
     applies_to: ClassVar[frozenset[str]] = frozenset()
+    # what training changes, for exact resume (harness/checkpoint.py)
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, config: BaseModel) -> None:
         self.config = config
@@ -101,6 +103,8 @@ class RegularizerStack:
         regularizers: the built regularizers, in the order of the suite's list.
         seed: seeds the generator passed to ``transform_batch``.
     """
+
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("regularizers", "seconds", "_rng")
 
     def __init__(self, regularizers: Sequence[Regularizer], seed: int) -> None:
         self.regularizers = tuple(regularizers)

@@ -53,6 +53,7 @@ class ResetRegularizer(Regularizer):
     """Re-initialise the last k layers every N frames; the replay buffer is kept."""
 
     applies_to: ClassVar[frozenset[str]] = ALL_CRITICS
+    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("next_reset_frames", "resets_done")
 
     def __init__(self, config: ResetConfig) -> None:
         super().__init__(config)

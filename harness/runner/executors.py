@@ -29,7 +29,7 @@ import signal
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
@@ -47,6 +47,11 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
+from harness.checkpoint import (
+    CHECKPOINTS_DIRNAME,
+    DEFAULT_CHECKPOINT_FRAMES,
+    CheckpointPolicy,
+)
 from harness.errors import MissingExtraError
 from harness.record import RunRecord
 from harness.registry import load_builtin_components
@@ -77,7 +82,8 @@ class SuiteOutcome:
     Attributes:
         skipped: run ids that had finished ``ok`` earlier.
         records: the records of the runs done now, in the order they finished.
-        interrupted: run ids left unfinished by a Ctrl-C (nothing of them is stored).
+        interrupted: run ids left unfinished by a Ctrl-C (nothing of them is stored but
+            their last checkpoint).
     """
 
     skipped: list[str] = field(default_factory=list)
@@ -102,6 +108,9 @@ class SuiteOutcome:
         if self.timed_out:
             parts = [f"{p} ({len(self.timed_out)} timed out)" if p.endswith(" failed") else p
                      for p in parts]
+        resumed = sum("resumed_from_frame" in r.provenance for r in self.records)
+        if resumed:
+            parts.append(f"{resumed} resumed from a checkpoint")
         if self.skipped:
             parts.append(f"{len(self.skipped)} skipped (finished earlier)")
         if self.interrupted:
@@ -163,7 +172,8 @@ class _Options:
 def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "process",
               workers: int | None = None, console: Console | None = None,
               run_timeout_s: float | None = None, retries: int = DEFAULT_RETRIES,
-              cpus_per_run: float = 1.0, address: str | None = None) -> SuiteOutcome:
+              cpus_per_run: float = 1.0, address: str | None = None,
+              checkpoint_every: int = DEFAULT_CHECKPOINT_FRAMES) -> SuiteOutcome:
     """Run every unfinished spec and write each record to ``store`` as it finishes.
 
     Each run saves its final Q-network under ``<store folder>/models/``; when all runs are
@@ -185,6 +195,9 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
         cpus_per_run: CPUs each Ray task asks for (``ray`` only).
         address: the Ray cluster to connect to (``ray`` only); default: an already initialized
             Ray, else a local instance that is shut down at the end.
+        checkpoint_every: frames between a run's checkpoints in
+            ``<store folder>/checkpoints/<run_id>.pt`` (``harness.checkpoint``; 0: none); an
+            unfinished run with a checkpoint resumes from it exactly.
 
     Raises:
         ValueError: an unknown executor or an option it does not take.
@@ -194,14 +207,21 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
     options = _Options(executor, workers, run_timeout_s, retries, cpus_per_run, address,
                        logging.getLogger().isEnabledFor(logging.INFO))
     _check_options(options)
+    if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) \
+            or checkpoint_every < 0:
+        raise ValueError(f"checkpoint_every = {checkpoint_every!r}; allowed: frames >= 0 "
+                         "(0: never)")
     todo, skipped = pending_specs(specs, store)
     outcome = SuiteOutcome(skipped=skipped)
     # absolute: Ray workers do not share the driver's working directory
     models_dir = (store.path.parent / MODELS_DIRNAME).absolute()
+    checkpoints = (CheckpointPolicy((store.path.parent / CHECKPOINTS_DIRNAME).absolute(),
+                                    checkpoint_every) if checkpoint_every > 0 else None)
+    files = _RunFiles(models_dir, checkpoints)
     if todo:
         with _ProgressDisplay(todo, console) as display:
             try:
-                _run_todo(todo, _Driver(store, outcome, display), models_dir, options)
+                _run_todo(todo, _Driver(store, outcome, display, checkpoints), files, options)
             except KeyboardInterrupt:
                 finished = {r.run_id for r in outcome.records}
                 outcome.interrupted = [s.run_id for s in todo if s.run_id not in finished]
@@ -232,36 +252,57 @@ def _check_options(options: _Options) -> None:
         raise ValueError("address and cpus_per_run are options of executor 'ray'")
 
 
-def _run_todo(todo: list[RunSpec], driver: _Driver, models_dir: Path,
+@dataclass(frozen=True)
+class _RunFiles:
+    """Where every run of a suite saves its model and its checkpoints (absolute paths: Ray
+    workers do not share the driver's working directory)."""
+
+    models_dir: Path
+    checkpoints: CheckpointPolicy | None
+
+    def run(self, spec: RunSpec, progress: Callable[[int], None]) -> RunRecord:
+        return run_one(spec, models_dir=self.models_dir, checkpoints=self.checkpoints,
+                       progress=progress)
+
+
+def _run_todo(todo: list[RunSpec], driver: _Driver, files: _RunFiles,
               options: _Options) -> None:
     if options.executor == "ray":
         num_cpus = options.workers or default_workers()
         with ray_session(options.address, num_cpus=num_cpus, verbose=options.verbose):
-            _run_ray(todo, driver, models_dir, options)
+            _run_ray(todo, driver, files, options)
         return
     workers = min(options.workers or default_workers(), len(todo))
     # One worker and no timeout: no process is worth spawning (and monkeypatches apply).
     if options.executor == "serial" or (workers == 1 and options.run_timeout_s is None):
         for spec in todo:
             progress = partial(driver.display.frames, spec.run_id)
-            driver.finish(run_one(spec, models_dir=models_dir, progress=progress))
+            driver.finish(files.run(spec, progress))
         return
-    _run_pool(todo, driver, models_dir, options, workers)
+    _run_pool(todo, driver, files, options, workers)
 
 
 class _Driver:
     """The driver's side of every executor: records in, store rows and progress out."""
 
-    def __init__(self, store: Store, outcome: SuiteOutcome, display: _ProgressDisplay) -> None:
+    def __init__(self, store: Store, outcome: SuiteOutcome, display: _ProgressDisplay,
+                 checkpoints: CheckpointPolicy | None = None) -> None:
         self.store = store
         self.outcome = outcome
         self.display = display
+        self.checkpoints = checkpoints
 
     def finish(self, record: RunRecord) -> None:
-        """Write ``record``; a Ctrl-C meanwhile waits until the store and the outcome agree."""
+        """Write ``record``; a Ctrl-C meanwhile waits until the store and the outcome agree.
+
+        The checkpoint of a run stored ``ok`` is deleted after the write (a kill between the
+        two leaves a checkpoint that nothing resumes: ok runs are skipped); a failed run
+        keeps its checkpoint, so its retry resumes from it."""
         with _sigint_deferred():
             self.store.write_record(record)
             self.outcome.records.append(record)
+        if record.status == "ok" and self.checkpoints is not None:
+            self.checkpoints.path_for(record.run_id).unlink(missing_ok=True)
         self.display.done(record)
 
 
@@ -310,7 +351,7 @@ def _timeout_error(run_timeout_s: float, how: str) -> str:
 # -- process: supervised spawn-started workers -------------------------------------------------
 
 
-def _run_pool(todo: list[RunSpec], driver: _Driver, models_dir: Path, options: _Options,
+def _run_pool(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _Options,
               workers: int) -> None:
     """Feed ``todo`` to ``workers`` worker processes, one run at a time each.
 
@@ -328,7 +369,7 @@ def _run_pool(todo: list[RunSpec], driver: _Driver, models_dir: Path, options: _
         while queue or any(w.spec is not None for w in pool):
             busy = sum(w.spec is not None for w in pool)
             while len(pool) < min(workers, busy + len(queue)):
-                pool.append(_PoolWorker(context, models_dir, options.verbose))
+                pool.append(_PoolWorker(context, files, options.verbose))
             for worker in pool:
                 if worker.ready and worker.spec is None and queue:
                     worker.assign(queue.popleft())
@@ -383,9 +424,9 @@ def _fail_all(queue: deque[RunSpec], driver: _Driver, error: str) -> None:
 class _PoolWorker:
     """One spawn-started worker process, its pipe and the run it holds."""
 
-    def __init__(self, context: Any, models_dir: Path, verbose: bool) -> None:
+    def __init__(self, context: Any, files: _RunFiles, verbose: bool) -> None:
         self.conn, child = context.Pipe(duplex=True)
-        self.process = context.Process(target=_pool_worker_main, args=(child, models_dir, verbose),
+        self.process = context.Process(target=_pool_worker_main, args=(child, files, verbose),
                                        daemon=True, name="bellwether-worker")
         self.process.start()
         child.close()  # so that the driver sees EOF when the worker dies
@@ -460,7 +501,7 @@ class _PoolWorker:
         self.kill()
 
 
-def _pool_worker_main(conn: multiprocessing.connection.Connection, models_dir: Path,
+def _pool_worker_main(conn: multiprocessing.connection.Connection, files: _RunFiles,
                       verbose: bool) -> None:
     # Ctrl-C reaches the whole process group; the driver decides what it stops. SIGTERM (a
     # timeout, or the driver stopping) unwinds the run, so its semaphores are released.
@@ -479,7 +520,7 @@ def _pool_worker_main(conn: multiprocessing.connection.Connection, models_dir: P
         def progress(frames: int, run_id: str = spec.run_id) -> None:
             conn.send(("frames", run_id, frames))
 
-        conn.send(("record", run_one(spec, models_dir=models_dir, progress=progress)))
+        conn.send(("record", files.run(spec, progress)))
 
 
 def _exit_on_sigterm(signum: int, frame: object) -> None:
@@ -520,7 +561,7 @@ def ray_session(address: str | None = None, *, num_cpus: int | None = None,
         kwargs.update(num_cpus=num_cpus or default_workers(), include_dashboard=False)
     try:
         ray.init(address=address, **kwargs)
-    except Exception as exc:  # noqa: BLE001 - Ray raises many kinds; all mean "no Ray here"
+    except Exception as exc:
         where = f"the Ray cluster at {address}" if address else "a local Ray instance"
         raise ExecutorError(f"cannot start {where}: {type(exc).__name__}: {exc}") from None
     try:
@@ -543,7 +584,7 @@ class _ProgressSink:
         return latest
 
 
-def _run_on_ray(spec: RunSpec, attempt: int, models_dir: Path, sink: Any,
+def _run_on_ray(spec: RunSpec, attempt: int, files: _RunFiles, sink: Any,
                 verbose: bool) -> RunRecord:
     """The Ray task: one attempt at one run, its progress reported to ``sink`` (fire and
     forget)."""
@@ -553,7 +594,7 @@ def _run_on_ray(spec: RunSpec, attempt: int, models_dir: Path, sink: Any,
         sink.report.remote(spec.run_id, attempt, frames)
 
     report(0)  # starts this attempt's timeout clock on the driver
-    return run_one(spec, models_dir=models_dir, progress=report)
+    return files.run(spec, report)
 
 
 def _lost_worker_errors(ray: Any) -> tuple[type[BaseException], ...]:
@@ -562,7 +603,7 @@ def _lost_worker_errors(ray: Any) -> tuple[type[BaseException], ...]:
     return tuple(getattr(ray.exceptions, n) for n in names if hasattr(ray.exceptions, n))
 
 
-def _run_ray(todo: list[RunSpec], driver: _Driver, models_dir: Path, options: _Options) -> None:
+def _run_ray(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _Options) -> None:
     """One Ray task per run attempt; a task whose worker died is submitted again (at most
     ``retries`` times), so each attempt has its own timeout clock."""
     ray = _import_ray()
@@ -575,7 +616,7 @@ def _run_ray(todo: list[RunSpec], driver: _Driver, models_dir: Path, options: _O
     started: dict[tuple[str, int], float] = {}  # (run id, attempt) -> first report seen
 
     def submit(spec: RunSpec, attempt: int) -> Any:
-        ref = task.remote(spec, attempt, models_dir, sink, options.verbose)
+        ref = task.remote(spec, attempt, files, sink, options.verbose)
         attempt_of[ref] = (spec, attempt)
         return ref
 

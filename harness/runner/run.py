@@ -17,13 +17,18 @@ import numpy as np
 import torch
 
 from harness.agents import DivergedError
+from harness.checkpoint import Checkpointer, CheckpointPolicy
 from harness.critics import parameter_count
 from harness.critics.matching import build_critic
 from harness.envs import Split, build_split
 from harness.metrics.generalization import generalization_metrics, overestimation
 from harness.record import ATTENTION_MEAN, RunRecord
 from harness.registry import AGENTS, load_builtin_components
-from harness.runner.detection import SCORES_DIRNAME, build_monitor, run_detection_metrics
+from harness.runner.detection import (
+    SCORES_DIRNAME,
+    build_monitor,
+    run_detection_metrics,
+)
 from harness.runner.evaluate import evaluate_levels, greedy_policy
 from harness.runner.security import (
     build_attack,
@@ -48,7 +53,8 @@ ProgressFn = Callable[[int], None]
 
 
 def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
-            models_dir: Path | None = None) -> RunRecord:
+            models_dir: Path | None = None,
+            checkpoints: CheckpointPolicy | None = None) -> RunRecord:
     """Train and evaluate one run; never raises for a failure inside the run.
 
     Every RNG (python, numpy, torch, the envs) is seeded from ``spec.seed``, and torch runs
@@ -59,6 +65,9 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         progress: called with the number of frames collected so far.
         models_dir: where to save the final Q-network and probe states as ``<run_id>.pt``
             (``harness.runner.security``); nothing is saved when None.
+        checkpoints: where and how often training saves its state (``harness.checkpoint``);
+            a run that finds its checkpoint there resumes from it and ends with the metrics
+            of an uninterrupted run (``provenance["resumed_from_frame"]`` says from where).
 
     Returns:
         A record with status ``ok``, ``failed`` (an exception, its text in ``error``) or
@@ -69,8 +78,9 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
     metrics: dict[str, float] = {}
     curves: list[tuple[int, str, float]] = []
     arrays: dict[str, list[Any]] = {}
+    checkpointer = Checkpointer(checkpoints, spec.run_id) if checkpoints is not None else None
     try:
-        metrics, curves, arrays = _train_and_evaluate(spec, progress, models_dir)
+        metrics, curves, arrays = _train_and_evaluate(spec, progress, models_dir, checkpointer)
     except DivergedError as exc:
         status, error = "diverged", str(exc)
     except Exception as exc:  # noqa: BLE001 - a crash in one run must not lose the others
@@ -81,17 +91,23 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
         attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
         spec_json=spec.canonical_json(), status=status, error=error, started_at=started,
-        finished_at=_now(), provenance=provenance(), metrics=metrics, curves=curves,
+        finished_at=_now(), provenance=provenance(checkpointer), metrics=metrics, curves=curves,
         arrays=arrays)
 
 
-def provenance() -> dict[str, object]:
-    """Versions and machine facts stored with every run."""
-    return {"versions": package_versions(), "python": platform.python_version(),
-            "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
+def provenance(checkpointer: Checkpointer | None = None) -> dict[str, object]:
+    """Versions and machine facts stored with every run, and the frame a resumed run
+    resumed from."""
+    facts: dict[str, object] = {
+        "versions": package_versions(), "python": platform.python_version(),
+        "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
+    if checkpointer is not None and checkpointer.resumed_from is not None:
+        facts["resumed_from_frame"] = checkpointer.resumed_from
+    return facts
 
 
-def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: Path | None
+def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: Path | None,
+                        checkpointer: Checkpointer | None
                         ) -> tuple[dict[str, float], list[tuple[int, str, float]],
                                    dict[str, list[Any]]]:
     load_builtin_components()
@@ -106,7 +122,8 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
     monitor = build_monitor(spec, agent)
     envs = _training_envs(split, agent.config.num_envs)
     try:
-        stats = agent.train(envs, seed=spec.seed * 1000 + _TRAIN_SEED_BLOCK, progress=progress)
+        stats = agent.train(envs, seed=spec.seed * 1000 + _TRAIN_SEED_BLOCK, progress=progress,
+                            checkpointer=checkpointer)
     finally:
         envs.close()
     eval_start = time.perf_counter()

@@ -316,6 +316,8 @@ BAD_OPTIONS = [
     pytest.param(["--executor", "ray", "--address", "127.0.0.1:6379", "--workers", "2"],
                  "--workers: given with --address", id="workers-with-address"),
     pytest.param(["--workers", "0"], "--workers: given 0", id="workers-zero"),
+    pytest.param(["--checkpoint-every", "-1"], "--checkpoint-every: given -1",
+                 id="checkpoint-negative"),
 ]
 
 

@@ -14,6 +14,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from harness.cli import main  # noqa: E402
+from harness.registry import load_builtin_components  # noqa: E402
 from harness.runner import run_suite  # noqa: E402
 from harness.runner.executors import TIMEOUT_PREFIX, ray_session  # noqa: E402
 from harness.runner.security import MODELS_DIRNAME  # noqa: E402
@@ -22,6 +23,7 @@ from harness.suite import expand, load_suite  # noqa: E402
 
 # Ray's start (about 4 s) and its workers' imports put every test here above a few seconds.
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+pytest_plugins = ["pytester"]
 
 RUN_TIMEOUT_S = 10.0  # far above a healthy 200-frame run, on a loaded machine
 
@@ -132,3 +134,30 @@ def test_zero_retries_gives_up_after_one_attempt(local_ray, corridor_suite,
     assert record.status == "failed" and "1 attempts (retries = 0)" in record.error
     assert [p.name for p in (tally / "always").iterdir()] == ["fault-0"]
 
+
+
+EXPECT_ANY_RETURN = """
+[[expect]]
+metric = "return/test"
+stat = "mean"
+where = { agent = "dqn" }
+min = -1000.0
+margin = 1.0
+"""
+
+
+def test_the_pytest_plugin_runs_its_suites_on_ray(local_ray, pytester: pytest.Pytester,  # noqa: ANN001
+                                                  corridor_suite, tmp_path: Path) -> None:
+    # pytester drops the modules its in-process session imported; components imported there
+    # would register twice in the next session, so they are imported here first
+    load_builtin_components()
+    suite = corridor_suite("plugin-on-ray", extra=EXPECT_ANY_RETURN)
+    results = tmp_path / "results"
+    outcome = pytester.runpytest("-p", "no:cacheprovider", "--bellwether-executor", "ray",
+                                 "--bellwether-tier", "smoke", "--bellwether-results",
+                                 str(results), str(suite))
+    outcome.assert_outcomes(passed=1)
+    outcome.stdout.fnmatch_lines(["*plugin-on-ray (tier smoke): 2 runs: 2 ok*"])
+    assert ray.is_initialized()  # the module's instance ran them, and is left running
+    with Store.in_results(results) as store:
+        assert [r["status"] for r in store.runs()] == ["ok", "ok"]
