@@ -381,3 +381,54 @@ def test_kill_9_of_the_driver_then_the_same_command_resumes_and_repeats_no_finis
                            capture_output=True, text=True, timeout=300, check=False)
     assert plain.returncode == 0, plain.stderr
     assert _metrics(results) == _metrics(reference)
+
+
+CRASHES_ONCE = """
+[suite]
+name = "crash-resume"
+seeds = [0]
+
+[budget]
+frames = 1200
+eval_episodes = 1
+
+[[env]]
+id = "fake/faulty"
+split = "iid"
+train_levels = 2
+test_levels = 2
+params = {{ fault = "crash", fault_at_step = 250, tally_dir = "{tally}", max_faults = 1 }}
+
+[[agent]]
+name = "dqn"
+id = "dqn"
+params = { learning_starts = 100, batch_size = 16, num_envs = 2, prioritized = true }
+critic = { id = "mlp", params = { hidden = [16] } }
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_run_whose_worker_died_resumes_from_its_checkpoint_on_the_retry(
+        tmp_path: Path) -> None:
+    # the worker kills itself once, after a checkpoint (step 250 of a level env's copy); with
+    # checkpoints the retry resumes from the last one, without them it starts over: both end
+    # with the same metrics
+    metrics = {}
+    for every in (300, 0):
+        suite = tmp_path / f"every-{every}.toml"
+        suite.write_text(CRASHES_ONCE.replace("{tally}", str(tmp_path / f"tally-{every}"))
+                         .replace("{{", "{").replace("}}", "}"))
+        results = tmp_path / f"results-{every}"
+        with Store.in_results(results) as store:
+            outcome = run_suite(expand(load_suite(suite)), store, executor="process",
+                                workers=1, run_timeout_s=120.0, retries=1,
+                                checkpoint_every=every)
+        [record] = outcome.records
+        assert record.status == "ok", record.error
+        assert len(list((tmp_path / f"tally-{every}").iterdir())) == 1  # it did die once
+        resumed = record.provenance.get("resumed_from_frame")
+        # checkpoints fall on the first chunk end (80 frames each) at or past 300·k
+        assert resumed == (640 if every else None)
+        metrics[every] = deterministic(record.metrics)
+    assert metrics[300] == metrics[0]
