@@ -227,10 +227,12 @@ def _cmd_validate(args: argparse.Namespace, out: Console, err: Console) -> int:
     if suite is None:
         return EXIT_CONFIG
     specs = expand(suite)
+    narrowed = ", narrowed by [[env]] agents/attacks" if suite.env_rules and any(
+        rule.agents is not None or not rule.attacks for rule in suite.env_rules.values()) else ""
     out.print(f"ok: {args.suite}: suite {suite.name!r}, {len(specs)} runs "
               f"({len(suite.envs)} env x {len(suite.agents)} agent x "
               f"{1 + len(suite.attacks)} attack x {1 + len(suite.defenses)} defense x "
-              f"{len(suite.seeds)} seed)", markup=False)
+              f"{len(suite.seeds)} seed{narrowed})", markup=False)
     return EXIT_OK
 
 

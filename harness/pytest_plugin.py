@@ -120,7 +120,8 @@ class BellwetherState:
         outcome = run_suite(specs, self.store, executor=self.executor, workers=self.workers,
                             **extra)
         log.info("bellwether: %s", outcome.summary())
-        return outcome, collect_runs(specs, self.store)
+        missing = {run_id for ids in outcome.unavailable.values() for run_id in ids}
+        return outcome, collect_runs([s for s in specs if s.run_id not in missing], self.store)
 
     def run_suite_once(self, path: Path) -> RunSet:
         """The runs of the collected suite at ``path``, running it on the first call."""
@@ -267,6 +268,21 @@ class _BellwetherItem(pytest.Item):
     def runs(self) -> RunSet:
         return _state(self.config).run_suite_once(self.path)
 
+    def skip_if_unavailable(self, where: dict[str, str]) -> None:
+        """Skip, with the install command, an item whose matching runs all belong to env
+        families whose extra is not installed (they were not run)."""
+        from harness.baseline import RunSet
+
+        entry = self.suite_state
+        if self.runs().matching(where) or entry.outcome is None:
+            return
+        everything = RunSet(specs=tuple(entry.specs), status={}, errors={}, metrics={})
+        wanted = {s.run_id for s in everything.matching(where)}
+        reasons = sorted(reason for reason, ids in entry.outcome.unavailable.items()
+                         if wanted & set(ids))
+        if reasons:
+            pytest.skip("not run: " + "; ".join(reasons))
+
     def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException],
                      style: Any = None) -> str:
         if isinstance(excinfo.value, BellwetherFailure):
@@ -283,7 +299,9 @@ class ExpectationItem(_BellwetherItem):
     def runtest(self) -> None:
         from harness.baseline import check_expectation
 
-        result = check_expectation(self.suite_state.suite.expectations[self.index], self.runs())
+        expect = self.suite_state.suite.expectations[self.index]
+        self.skip_if_unavailable(dict(expect.where))
+        result = check_expectation(expect, self.runs())
         if not result.passed:
             raise BellwetherFailure(result.describe())
 
@@ -300,6 +318,8 @@ class GateItem(_BellwetherItem):
 
         entry = self.suite_state
         assert entry.baseline is not None
+        self.skip_if_unavailable({"env": self.cell.env, "agent": self.cell.agent,
+                                  "attack": self.cell.attack, "defense": self.cell.defense})
         gate = gate_one(entry.suite, self.runs(), entry.baseline, self.index, self.cell)
         entry.gates.append(gate)
         if gate.outcome in ("regressed", "failed"):

@@ -12,6 +12,7 @@ import hashlib
 import json
 import tomllib
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from functools import cached_property
 from importlib import metadata
 from pathlib import Path
@@ -110,6 +111,10 @@ class EnvEntry(_Strict):
     level_seed: Annotated[int, Field(ge=0)] = 0
     params: dict[str, Any] = Field(default_factory=dict)
     name: Label | None = None
+    # The [[agent]] names that train on this env (default: every agent), and whether the
+    # [[attack]] and defense entries cross it (false: only its clean, undefended runs).
+    agents: Annotated[list[Label], Field(min_length=1)] | None = None
+    attacks: bool = True
 
     @field_validator("train_levels")
     @classmethod
@@ -318,12 +323,24 @@ def package_versions() -> dict[str, str | None]:
     return out
 
 
+_LATER_ENV_KEYS: dict[str, Any] = {"agents": None, "attacks": True}
+
+
+@dataclass(frozen=True)
+class EnvRule:
+    """``[[env]] agents`` (None: every agent) and ``attacks`` of one env entry."""
+
+    agents: frozenset[str] | None = None
+    attacks: bool = True
+
+
 class Suite:
     """A validated suite: the parsed model, its file, and resolved components."""
 
     def __init__(self, model: SuiteModel, file: Path, envs: list[EnvSpec], agents: list[AgentSpec],
                  attacks: list[ComponentSpec], scorers: list[ComponentSpec],
-                 defenses: list[DefenseSpec]) -> None:
+                 defenses: list[DefenseSpec],
+                 env_rules: Mapping[str, EnvRule] | None = None) -> None:
         self.model = model
         self.file = file
         self.envs = envs
@@ -331,6 +348,22 @@ class Suite:
         self.attacks = attacks
         self.scorers = scorers
         self.defenses = defenses
+        self.env_rules = dict(env_rules or {})
+
+    def rule(self, env: EnvSpec) -> EnvRule:
+        """Which agents train on ``env`` and whether it is attacked (``[[env]] agents`` and
+        ``attacks``)."""
+        return self.env_rules.get(env.label, EnvRule())
+
+    def agents_on(self, env: EnvSpec) -> list[AgentSpec]:
+        rule = self.rule(env)
+        return [a for a in self.agents if rule.agents is None or a.label in rule.agents]
+
+    def attacks_on(self, env: EnvSpec) -> list[ComponentSpec]:
+        return self.attacks if self.rule(env).attacks else []
+
+    def defenses_on(self, env: EnvSpec) -> list[DefenseSpec]:
+        return self.defenses if self.rule(env).attacks else []
 
     @property
     def name(self) -> str:
@@ -364,7 +397,14 @@ class Suite:
 
     def suite_hash(self) -> str:
         """Content hash of the validated suite (key order independent)."""
-        text = json.dumps(self.model.model_dump(mode="json"), sort_keys=True)
+        data = self.model.model_dump(mode="json")
+        for env in data["env"]:
+            # keys added after baselines were first written hash only when set, so a suite
+            # that does not use them keeps its hash (and its committed baselines)
+            for key, default in _LATER_ENV_KEYS.items():
+                if env.get(key) == default:
+                    env.pop(key)
+        text = json.dumps(data, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -402,16 +442,19 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
     load_builtin_components()
     from attacks import ATTACKS
 
-    envs = [spec for i, e in enumerate(model.env) for spec in _resolve_env(e, f"env[{i}]")]
-    envs = _relabel_envs(envs)
+    entries = [(i, spec) for i, e in enumerate(model.env) for spec in _resolve_env(e, f"env[{i}]")]
+    envs = _relabel_envs([spec for _, spec in entries])
     agents = [_resolve_agent(a, f"agent[{i}]") for i, a in enumerate(model.agent)]
     _reject_duplicate_labels([a.label for a in agents], "agent", "name")
+    rules = _env_rules(model, [i for i, _ in entries], envs, [a.label for a in agents])
     for i, agent in enumerate(agents):
-        _check_agent_fits(agent, envs, f"agent[{i}]")
+        _check_agent_fits(agent, [e for e in envs if rules[e.label].agents is None
+                                  or agent.label in rules[e.label].agents], f"agent[{i}]")
     attacks = [_resolve_component(ATTACKS, a, f"attack[{i}]") for i, a in enumerate(model.attack)]
     attacks = _relabel(attacks, [a.name for a in model.attack], "attack")
+    attacked = [e for e in envs if rules[e.label].attacks]
     for i, attack in enumerate(attacks):
-        _check_attack_fits(ATTACKS.get(attack.id).cls, attack, envs, f"attack[{i}]")
+        _check_attack_fits(ATTACKS.get(attack.id).cls, attack, attacked, f"attack[{i}]")
     detectors = [_resolve_component(DETECTORS, d, f"detector[{i}]")
                  for i, d in enumerate(model.detector)]
     detectors = _relabel(detectors, [d.name for d in model.detector], "detector")
@@ -430,10 +473,26 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
                             threshold=(e.threshold if e.threshold is not None
                                        else DEFAULT_DEFENSE_Z))
                 for d, e in zip(detectors, model.detector) if e.mode is not None]
-    suite = Suite(model, file, envs, agents, attacks, scorers, defenses)
+    suite = Suite(model, file, envs, agents, attacks, scorers, defenses, rules)
     for i, expect in enumerate(model.expect):
         _check_expect(expect, suite, f"expect[{i}]")
     return suite
+
+
+def _env_rules(model: SuiteModel, entry_of: list[int], envs: list[EnvSpec],
+               agent_labels: list[str]) -> dict[str, EnvRule]:
+    """Each env label's :class:`EnvRule`; ``[[env]] agents`` must name ``[[agent]]`` entries."""
+    rules = {}
+    for index, env in zip(entry_of, envs):
+        entry = model.env[index]
+        if entry.agents is not None:
+            for j, name in enumerate(entry.agents):
+                if name not in agent_labels:
+                    raise ConfigError(f"env[{index}].agents[{j}]", name, agent_labels)
+        rules[env.label] = EnvRule(
+            agents=frozenset(entry.agents) if entry.agents is not None else None,
+            attacks=entry.attacks)
+    return rules
 
 
 def _resolve_component(registry: Registry[Any], ref: ComponentRef | AttackEntry | DetectorEntry,
@@ -647,13 +706,14 @@ def _check_expect(expect: ExpectEntry, suite: Suite, path: str) -> None:
 
 def expand(suite: Suite, tier: Tier = "full") -> list[RunSpec]:
     """The run matrix env × agent × (none + attacks) × (no defense + defenses) × seed,
-    with the budget of ``tier`` (see :meth:`Suite.budget`)."""
+    with the budget of ``tier`` (see :meth:`Suite.budget`); an env's ``agents`` and
+    ``attacks`` keys narrow its part of it."""
     budget = suite.budget(tier)
     specs = []
     for env in suite.envs:
-        for agent in suite.agents:
-            for attack in [None, *suite.attacks]:
-                for defense in [None, *suite.defenses]:
+        for agent in suite.agents_on(env):
+            for attack in [None, *suite.attacks_on(env)]:
+                for defense in [None, *suite.defenses_on(env)]:
                     for seed in suite.seeds:
                         specs.append(RunSpec(suite=suite.name, env=env, agent=agent, attack=attack,
                                              defense=defense, detectors=tuple(suite.scorers),

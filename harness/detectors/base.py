@@ -35,8 +35,9 @@ SCAN_CHUNK = 4096
 
 
 def without_labels(batch: TensorDictBase) -> TensorDictBase:
-    """A shallow copy of ``batch`` without the ``"poison"`` ground truth."""
-    return batch.exclude(POISON)
+    """``batch`` without the ``"poison"`` ground truth: a shallow copy when it has labels,
+    ``batch`` itself when it has none (detectors do not write into what they score)."""
+    return batch.exclude(POISON) if POISON in batch.keys() else batch
 
 
 class Detector:

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from attacks.base import FLAG_KEY
+from attacks.base import FLAG_KEY, POISON
 from harness.detectors.base import Detector, without_labels
 
 MODIFIED_Z_SCALE = 0.6745
@@ -224,7 +224,7 @@ class TransitionMonitor:
         serials = self._slot_serial[slots]
         first_use = self._first_use.data
         before_use = first_use[serials] < 0
-        view = without_labels(batch).exclude("td_error")
+        view = batch.exclude(POISON, "td_error")  # labels removed, as without_labels does
         if residuals is not None:
             view.set(RESIDUAL_KEY, residuals.reshape(view.batch_size))
         for label, detector in self.detectors.items():

@@ -140,6 +140,12 @@ class LevelFamily(ABC):
     def __init__(self, config: ComponentConfig) -> None:
         self.config = config
 
+    @classmethod
+    def check_extra(cls) -> None:
+        """Raise ``MissingExtraError`` when the packages this family's envs need are not
+        installed (the runner then skips its runs with that reason); families of the base
+        install need nothing."""
+
     def levels(
         self, split: str, train_levels: int, test_levels: int, seed: int
     ) -> tuple[list[Level], list[Level]]:

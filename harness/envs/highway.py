@@ -223,7 +223,7 @@ def _import_highway_env() -> None:
     try:
         importlib.import_module("highway_env")
     except ImportError as exc:
-        raise MissingExtraError("the highway/* level families", "highway") from exc
+        raise MissingExtraError("highway-env (highway/*)", "highway") from exc
 
 
 def _env_class(path: str) -> type[gym.Env]:
@@ -431,6 +431,11 @@ class HighwayScenarioFamily(LevelFamily):
     trigger_dims: ClassVar[int | None] = ROWS * len(FEATURES)
     num_actions: ClassVar[int | None] = len(ACTION_NAMES)
     max_episode_steps: ClassVar[int] = max(spec.steps for spec in SCENARIO_SPECS.values())
+
+    @classmethod
+    def check_extra(cls) -> None:
+        """highway-env must import (the ``highway`` extra)."""
+        _import_highway_env()
 
     config: HighwayTrafficConfig
 

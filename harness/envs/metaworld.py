@@ -182,6 +182,11 @@ class _MetaWorldFamily(LevelFamily):
     trigger_dims: ClassVar[int | None] = OBSERVATION_DIMS
     goal_observable: ClassVar[bool]
 
+    @classmethod
+    def check_extra(cls) -> None:
+        """Meta-World must import (the ``metaworld`` extra)."""
+        _env_dict()
+
     def __init__(self, config: ComponentConfig) -> None:
         super().__init__(config)
         self.max_episode_steps = int(config.max_episode_steps)  # type: ignore[attr-defined]

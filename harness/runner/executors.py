@@ -54,7 +54,7 @@ from harness.checkpoint import (
 )
 from harness.errors import MissingExtraError
 from harness.record import RunRecord
-from harness.registry import load_builtin_components
+from harness.registry import ENVS, load_builtin_components
 from harness.runner.detection import derive_detection_metrics
 from harness.runner.run import provenance, run_one
 from harness.runner.security import MODELS_DIRNAME, derive_security_metrics
@@ -84,11 +84,14 @@ class SuiteOutcome:
         records: the records of the runs done now, in the order they finished.
         interrupted: run ids left unfinished by a Ctrl-C (nothing of them is stored but
             their last checkpoint).
+        unavailable: reason → run ids not run because their env family's packages are not
+            installed (``LevelFamily.check_extra``); nothing of them is stored.
     """
 
     skipped: list[str] = field(default_factory=list)
     records: list[RunRecord] = field(default_factory=list)
     interrupted: list[str] = field(default_factory=list)
+    unavailable: dict[str, list[str]] = field(default_factory=dict)
 
     @property
     def failed(self) -> list[RunRecord]:
@@ -113,9 +116,12 @@ class SuiteOutcome:
             parts.append(f"{resumed} resumed from a checkpoint")
         if self.skipped:
             parts.append(f"{len(self.skipped)} skipped (finished earlier)")
+        for reason, run_ids in sorted(self.unavailable.items()):
+            parts.append(f"{len(run_ids)} skipped ({reason})")
         if self.interrupted:
             parts.append(f"{len(self.interrupted)} not run (interrupted)")
-        total = len(self.records) + len(self.skipped) + len(self.interrupted)
+        total = (len(self.records) + len(self.skipped) + len(self.interrupted)
+                 + sum(len(ids) for ids in self.unavailable.values()))
         return f"{total} runs: " + (", ".join(parts) if parts else "nothing to do")
 
 
@@ -136,6 +142,24 @@ def default_workers() -> int:
     """One worker per core: each run uses one torch thread."""
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                else (os.cpu_count() or 1))
+
+
+def unavailable_specs(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
+    """Reason → ids of the specs whose env family cannot build its envs here because an
+    extra is not installed (``LevelFamily.check_extra``; e.g. ``highway-env (highway/*)
+    needs the 'highway' extra: pip install 'bellwether[highway]'``)."""
+    load_builtin_components()
+    reasons: dict[str, str] = {}
+    for env_id in sorted({s.env.id for s in specs}):
+        try:
+            ENVS.get(env_id).cls.check_extra()
+        except MissingExtraError as exc:
+            reasons[env_id] = str(exc)
+    out: dict[str, list[str]] = {}
+    for spec in specs:
+        if spec.env.id in reasons and spec.run_id not in out.get(reasons[spec.env.id], []):
+            out.setdefault(reasons[spec.env.id], []).append(spec.run_id)
+    return out
 
 
 def pending_specs(specs: Sequence[RunSpec], store: Store) -> tuple[list[RunSpec], list[str]]:
@@ -176,6 +200,9 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
               checkpoint_every: int = DEFAULT_CHECKPOINT_FRAMES) -> SuiteOutcome:
     """Run every unfinished spec and write each record to ``store`` as it finishes.
 
+    Specs whose env family needs an extra that is not installed are not run; the outcome
+    lists them under ``unavailable`` with the install command.
+
     Each run saves its final Q-network under ``<store folder>/models/``; when all runs are
     done, the cross-run ``attack/*`` metrics are derived and written onto the attacked runs
     (``harness.runner.security.derive_security_metrics``).
@@ -211,8 +238,11 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             or checkpoint_every < 0:
         raise ValueError(f"checkpoint_every = {checkpoint_every!r}; allowed: frames >= 0 "
                          "(0: never)")
+    unavailable = unavailable_specs(specs)
+    missing = {run_id for ids in unavailable.values() for run_id in ids}
+    specs = [s for s in specs if s.run_id not in missing]
     todo, skipped = pending_specs(specs, store)
-    outcome = SuiteOutcome(skipped=skipped)
+    outcome = SuiteOutcome(skipped=skipped, unavailable=unavailable)
     # absolute: Ray workers do not share the driver's working directory
     models_dir = (store.path.parent / MODELS_DIRNAME).absolute()
     checkpoints = (CheckpointPolicy((store.path.parent / CHECKPOINTS_DIRNAME).absolute(),

@@ -6,6 +6,8 @@ executor); two go through a real subprocess of the console script.
 
 from __future__ import annotations
 
+import importlib.util
+
 import os
 import sqlite3
 import subprocess
@@ -304,8 +306,14 @@ def test_the_smoke_suite_runs_end_to_end(tmp_path: Path, capsys) -> None:  # noq
     con.close()
     assert [r for r in rows if r[2] != "ok"] == []
     assert code == 0, err
-    assert len(rows) == 3 * 2 * 9  # 3 envs x 2 agents x (none + 8 attack families) x 1 seed
+    # 3 envs x 2 agents x (none + 8 attack families) x 1 seed, plus one clean dqn run on each
+    # of highway-env and Meta-World when their extras are installed (skipped otherwise)
+    extras = [env for env, module in (("highway/highway", "highway_env"),
+                                      ("metaworld/ml1-goals", "metaworld"))
+              if importlib.util.find_spec(module) is not None]
+    assert len(rows) == 3 * 2 * 9 + len(extras)
     assert {r[0] for r in rows} == {"gymnasium/cartpole-physics", "gymnasium/frozenlake-maps",
-                                    "fake/corridor"}
+                                    "fake/corridor", *extras}
+    assert {(r[0], r[1]) for r in rows if r[0] in extras} == {(env, "dqn") for env in extras}
     for name in LEADERBOARD_FILES:
         assert (results / "leaderboard" / name).is_file()
