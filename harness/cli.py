@@ -20,6 +20,7 @@ from rich.console import Console
 
 if TYPE_CHECKING:
     from harness.store import Store
+    from harness.suite import RunSpec
 
 EXIT_OK, EXIT_RUN_FAILED, EXIT_CONFIG = 0, 1, 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
@@ -47,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-leaderboard", action="store_true",
                      help="do not rebuild <results>/leaderboard after the runs")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--only", action="append", default=[], metavar="KEY=VALUE",
+                     help="run only the suite's runs whose env, agent, attack or defense label "
+                          "or seed is VALUE (repeatable: values of one key are alternatives, "
+                          "different keys must all match); the run ids stay the suite's")
 
     validate = sub.add_parser("validate", help="check a suite without running anything")
     validate.add_argument("suite", type=Path)
@@ -95,6 +100,36 @@ def _add_execution_options(parser: argparse.ArgumentParser) -> None:
                        help="save each run's training state every FRAMES frames under "
                             "RESULTS/checkpoints/; an unfinished run resumes from its "
                             "checkpoint exactly (0: never; default: 10000)")
+
+
+ONLY_KEYS = ("env", "agent", "attack", "defense", "seed")
+
+
+def _only(specs: list[RunSpec], filters: list[str]) -> list[RunSpec]:
+    """The specs that match every ``KEY=VALUE`` of ``--only`` (one value of each key given).
+
+    Raises:
+        _OptionError: a filter without ``=``, an unknown key, or a value no run of the suite has.
+    """
+    wanted: dict[str, set[str]] = {}
+    for text in filters:
+        key, sep, value = text.partition("=")
+        if not sep or key not in ONLY_KEYS:
+            raise _OptionError(f"--only: given {text!r}; allowed: KEY=VALUE with KEY one of "
+                               f"{', '.join(ONLY_KEYS)}")
+        wanted.setdefault(key, set()).add(value)
+
+    def labels(spec: RunSpec) -> dict[str, str]:
+        return {"env": spec.env.label, "agent": spec.agent.label, "attack": spec.attack_label,
+                "defense": spec.defense_label, "seed": str(spec.seed)}
+
+    for key, values in wanted.items():
+        known = sorted({labels(s)[key] for s in specs})
+        for value in sorted(values):
+            if value not in known:
+                raise _OptionError(f"--only: given {key}={value!r}; allowed: {key} = one of "
+                                   f"{', '.join(known)}")
+    return [s for s in specs if all(labels(s)[k] in v for k, v in wanted.items())]
 
 
 def _execution_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -250,7 +285,11 @@ def _cmd_run(args: argparse.Namespace, out: Console, err: Console) -> int:
     suite = _load(args.suite, err)
     if suite is None:
         return EXIT_CONFIG
-    specs = expand(suite)
+    try:
+        specs = _only(expand(suite), args.only)
+    except _OptionError as exc:
+        err.print(f"error: {exc}", markup=False)
+        return EXIT_CONFIG
     with ExitStack() as stack:
         store = _open_for_runs(stack, options, args.results, err, store_label="--results: ")
         if store is None:

@@ -19,6 +19,7 @@ import pytest
 from harness.agents import DQNAgent
 from harness.cli import main
 from harness.store import STORE_FILENAME
+from harness.suite import expand, load_suite
 
 ROOT = Path(__file__).resolve().parents[2]
 LEADERBOARD_FILES = ("leaderboard.md", "leaderboard.csv", "index.html")
@@ -179,6 +180,38 @@ def test_run_writes_the_store_and_the_leaderboard_and_skips_on_rerun(
     assert code == 0, err
     assert store_rows(results) == rows  # same runs, same finished_at: nothing re-ran
     assert "2 skipped" in out
+
+
+def test_only_runs_the_matching_runs_under_the_suites_run_ids(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    code, out, err = run_cli(capsys, "run", tiny_suite, "--results", results, "--executor",
+                             "serial", "--quiet", "--no-leaderboard", "--only", "seed=1",
+                             "--only", "agent=dqn")
+    assert code == 0, err
+    assert "tiny: 1 runs: 1 ok" in out
+    [(run_id, status, _)] = store_rows(results)
+    seed_1 = [s for s in expand(load_suite(tiny_suite)) if s.seed == 1]
+    assert status == "ok" and [s.run_id for s in seed_1] == [run_id]
+    code, out, err = run_cli(capsys, "run", tiny_suite, "--results", results, "--executor",
+                             "serial", "--quiet", "--no-leaderboard")
+    assert code == 0 and "2 runs: 1 ok, 1 skipped (finished earlier)" in out, err
+
+
+@pytest.mark.parametrize(("only", "message"), [
+    ("seed=7", "--only: given seed='7'; allowed: seed = one of 0, 1"),
+    ("agent=dq", "--only: given agent='dq'; allowed: agent = one of dqn"),
+    ("colour=red", "--only: given 'colour=red'; allowed: KEY=VALUE with KEY one of env, agent, "
+                   "attack, defense, seed"),
+    ("seed", "--only: given 'seed'; allowed: KEY=VALUE"),
+])
+def test_a_bad_only_filter_exits_2_and_writes_nothing(
+        only: str, message: str, tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    code, _, err = run_cli(capsys, "run", tiny_suite, "--results", results, "--only", only)
+    assert code == 2
+    assert message in one_line(err)
+    assert not results.exists()
 
 
 def test_no_leaderboard_flag_skips_the_files(tiny_suite: Path, tmp_path: Path,
