@@ -1,6 +1,7 @@
 # make demo  - create .venv if missing, install torch (pinned) then Bellwether, run the quickstart
 # make test  - same venv, run the test suite
 # make bench - throughput benchmark against a plain-PyTorch reference loop
+# make publish - every benchmark suite at its full budget into results/publish (hours; resumable)
 PYTHON ?= python3.11
 VENV ?= .venv
 # torchrl 0.15's compiled extension (prioritized replay) matches this torch; override with care.
@@ -11,7 +12,13 @@ EXTRAS ?= all
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.bellwether-installed-torch-$(TORCH_VERSION)-$(EXTRAS)
 
-.PHONY: demo test bench install clean-results
+# The suites of the published benchmark, run into one store. Re-running the target skips the
+# finished runs and resumes the unfinished ones from their checkpoints.
+PUBLISH_SUITES ?= generalization-cartpole generalization-frozenlake highway-generalization \
+	highway-security metaworld-ml1 security-cartpole security-detectors security-defenses
+PUBLISH_RESULTS ?= results/publish
+
+.PHONY: demo test bench publish install clean-results
 
 install: $(STAMP)
 
@@ -33,6 +40,13 @@ test: install
 
 bench: install
 	$(BIN)/python bench/throughput.py
+
+publish: install
+	status=0; for suite in $(PUBLISH_SUITES); do \
+		$(BIN)/bellwether run suites/$$suite.toml --results $(PUBLISH_RESULTS) --no-leaderboard \
+			|| status=$$?; \
+	done; \
+	$(BIN)/bellwether leaderboard --results $(PUBLISH_RESULTS) && exit $$status
 
 clean-results:
 	rm -rf results/bellwether.sqlite* results/leaderboard
