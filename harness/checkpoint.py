@@ -274,14 +274,16 @@ class Checkpointer:
         self.path = policy.path_for(run_id)
         self.every_frames = policy.every_frames
         self.run_id = run_id
-        self._next = policy.every_frames
+        self._saved_at = 0
         self.resumed_from: int | None = None
 
     def due(self, frames: int) -> bool:
-        """True once per interval: at the first chunk end at or past the next multiple."""
-        if self.every_frames <= 0 or frames < self._next:
+        """True once per interval: at the first chunk end at or past the next multiple of
+        ``every_frames`` after the last save (or the frame resumed from)."""
+        every = self.every_frames
+        if every <= 0 or frames // every <= self._saved_at // every:
             return False
-        self._next = (frames // self.every_frames + 1) * self.every_frames
+        self._saved_at = frames
         return True
 
     def save(self, agent: Any, loop: LoopState) -> None:
@@ -324,8 +326,6 @@ class Checkpointer:
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise CheckpointError(f"checkpoint {self.path} does not fit this run "
                                   f"({type(exc).__name__}: {str(exc)[:200]}); {fix}") from exc
-        self.resumed_from = loop.frames
-        self._next = (loop.frames // self.every_frames + 1) * self.every_frames \
-            if self.every_frames > 0 else 0
+        self.resumed_from = self._saved_at = loop.frames
         log.info("resuming %s from its checkpoint at frame %d", self.run_id, loop.frames)
         return loop

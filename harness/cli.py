@@ -119,9 +119,12 @@ def _only(specs: list[RunSpec], filters: list[str]) -> list[RunSpec]:
                                f"{', '.join(ONLY_KEYS)}")
         wanted.setdefault(key, set()).add(value)
 
+    from harness.baseline import RunSet
+
     def labels(spec: RunSpec) -> dict[str, str]:
-        return {"env": spec.env.label, "agent": spec.agent.label, "attack": spec.attack_label,
-                "defense": spec.defense_label, "seed": str(spec.seed)}
+        cell = RunSet.cell_of(spec)
+        return {"env": cell.env, "agent": cell.agent, "attack": cell.attack,
+                "defense": cell.defense, "seed": str(spec.seed)}
 
     for key, values in wanted.items():
         known = sorted({labels(s)[key] for s in specs})

@@ -42,7 +42,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 
-from harness.agents.dqn import DivergedError, TrainStats, train_in_chunks
+from harness.agents.dqn import DivergedError, DQNAgent, TrainStats, train_in_chunks
 from harness.checkpoint import Checkpointer
 from harness.errors import ConfigError
 from harness.registry import ComponentConfig
@@ -278,14 +278,9 @@ class ActorCriticAgent(ABC):
         """The attacker's surrogate Q [N, 1] (``attacks.base.QFunction``)."""
         return torch.from_numpy(self.q_values(observation.numpy()))
 
-    def attach_attack(self, attack: Transform) -> None:
-        """Poison every buffer write with ``attack`` (``attacks.base.PoisonAttack``), as
-        DQN does; its surrogate Q is Q(s, π(s)) of this agent (:meth:`q_values`)."""
-        bind = getattr(attack, "bind", None)
-        if bind is not None:
-            bind(self._surrogate, self.config.gamma)
-        self.attack = attack
-        self.buffer.append_transform(attack)
+    # DQN's: bind the attacker's surrogate (:meth:`_surrogate`, Q(s, π(s)) here) and append
+    # the attack to the buffer's transforms
+    attach_attack = DQNAgent.attach_attack
 
     def attach_monitor(self, monitor: Any) -> None:
         """Show every written and every sampled batch to ``monitor``
@@ -317,12 +312,8 @@ class ActorCriticAgent(ABC):
                                     batch.get("action").to(torch.float32))
         return (q - target).abs().max(dim=0).values
 
-    def td_residuals(self, chunk: int = 4096) -> np.ndarray:
-        """|TD residual| of every stored transition under the final networks, shape [N]."""
-        size = len(self.buffer)
-        out = [self.bellman_residuals(self.buffer.storage[lo:min(size, lo + chunk)])
-               for lo in range(0, size, chunk)]
-        return torch.cat(out).numpy() if out else np.zeros(0)
+    # DQN's chunked scan of :meth:`bellman_residuals` over the whole storage
+    td_residuals = DQNAgent.td_residuals
 
     # -- learning --------------------------------------------------------------------------------
 

@@ -163,7 +163,8 @@ class DQNAgent:
     def attach_attack(self, attack: Transform) -> None:
         """Poison every buffer write with ``attack``, a TorchRL ``Transform`` whose ``inv``
         runs in ``ReplayBuffer.extend`` (``attacks.base.PoisonAttack``). The attacker's
-        surrogate Q is :meth:`_surrogate`, read without gradients."""
+        surrogate Q is the agent's ``_surrogate``, read without gradients (the actor-critic
+        agents use this method too)."""
         bind = getattr(attack, "bind", None)
         if bind is not None:
             bind(self._surrogate, self.config.gamma)

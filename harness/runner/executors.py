@@ -157,9 +157,10 @@ def unavailable_specs(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
             reasons[env_id] = str(exc)
     out: dict[str, list[str]] = {}
     for spec in specs:
-        if spec.env.id in reasons and spec.run_id not in out.get(reasons[spec.env.id], []):
+        if spec.env.id in reasons:
             out.setdefault(reasons[spec.env.id], []).append(spec.run_id)
-    return out
+    # duplicate specs are one run, as pending_specs counts them
+    return {reason: list(dict.fromkeys(ids)) for reason, ids in out.items()}
 
 
 def pending_specs(specs: Sequence[RunSpec], store: Store) -> tuple[list[RunSpec], list[str]]:
