@@ -9,6 +9,8 @@ that learns — the loss, the buffer, the target updates, n-step returns — is 
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import logging
 import math
 import time
@@ -31,6 +33,7 @@ from torchrl.data import (
 from torchrl.envs.transforms import MultiStepTransform, Transform
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+from torchrl.objectives.value import TD0Estimator
 
 from harness.checkpoint import Checkpointer, CheckpointError, LoopState
 from harness.critics import build_q_network
@@ -78,6 +81,65 @@ class DQNConfig(ComponentConfig):
         if self.eps_end > self.eps_start:
             raise ValueError(f"eps_end ({self.eps_end}) <= eps_start ({self.eps_start})")
         return self
+
+
+class TargetForwardTD0(TD0Estimator):
+    """TorchRL's TD(0) estimator with a cheaper bootstrap value for DQNLoss (not double).
+
+    TorchRL's ``TD0Estimator`` gets max_a′ Q_target(s′, a′) by swapping the target parameters
+    into the ``QValueActor`` and running it on a TensorDict (~0.29 ms per 128-transition batch
+    with the 120-84 MLP here, most of it the swap and the TensorDict wrappers). This one runs
+    a copy of the Q-network that holds the loss's target parameter tensors themselves (~0.10
+    ms). The target updaters and resets change those tensors in place, so the copy always
+    computes with the current target parameters; if the tensors are ever replaced, the copy is
+    bound to the new ones. The copy mirrors the online network's train/eval mode, as the
+    swapped-in actor does. Everything else (γⁿ of n-step transitions, the terminated mask,
+    the return) is TorchRL's; the value is bit-identical (``tests/unit/test_agents.py``).
+    """
+
+    def __init__(self, *, gamma: float, value_network: nn.Module, qnet: nn.Module,
+                 target_params: TensorDictBase) -> None:
+        super().__init__(gamma=gamma, value_network=value_network)
+        # a tuple, so that the copy is not a registered submodule (not in the loss's
+        # state_dict: its tensors are the target parameters the loss saves already)
+        self._copy = (copy.deepcopy(qnet),)
+        self._online = (qnet,)
+        self._bound: list[torch.Tensor] = []  # the target tensors the copy holds
+        self._bind(target_params)
+
+    @classmethod
+    def replacing(cls, default: TD0Estimator, qnet: nn.Module,
+                  target_params: TensorDictBase) -> TargetForwardTD0:
+        """The estimator for the loss whose default TD(0) estimator is ``default`` (its γ and
+        tensor keys)."""
+        estimator = cls(gamma=float(default.gamma), value_network=default.value_network,
+                        qnet=qnet, target_params=target_params)
+        estimator.set_keys(**dataclasses.asdict(default.tensor_keys))
+        return estimator
+
+    @staticmethod
+    def _leaves(target_params: TensorDictBase) -> list[torch.Tensor]:
+        # the QValueActor's parameters nest as module.0 (its TensorDictModule).module (qnet)
+        return list(target_params.get(("module", "0", "module")).values(True, True))
+
+    def _bind(self, target_params: TensorDictBase) -> None:
+        target_params.get(("module", "0", "module")).to_module(self._copy[0], return_swap=False)
+        self._bound[:] = self._leaves(target_params)
+
+    def _next_value(self, tensordict: TensorDictBase, target_params: TensorDictBase | None,
+                    kwargs: dict[str, Any]) -> torch.Tensor:
+        if target_params is None:
+            return super()._next_value(tensordict, target_params, kwargs)
+        leaves = self._leaves(target_params)
+        if len(leaves) != len(self._bound) or any(
+                now is not bound for now, bound in zip(leaves, self._bound, strict=True)):
+            self._bind(target_params)
+        target, online = self._copy[0], self._online[0]
+        if target.training != online.training:
+            target.train(online.training)
+        with torch.no_grad():
+            q = target(tensordict.get(("next", "observation")))
+        return q.max(dim=-1, keepdim=True).values
 
 
 class DivergedError(RuntimeError):
@@ -130,6 +192,9 @@ class DQNAgent:
         interval = max(1, config.target_update_frames // config.train_every_frames)
         self.target_updater = (HardUpdate(self.loss, value_network_update_interval=interval)
                                if config.tau == 1.0 else SoftUpdate(self.loss, tau=config.tau))
+        if isinstance(self.loss, DQNLoss) and not config.double:
+            self.loss.make_value_estimator(TargetForwardTD0.replacing(
+                self.loss.value_estimator, self.qnet, self.loss.target_value_network_params))
         self.buffer = self._build_buffer()
         # done_keys=[]: the transform then gathers the end flags of the window's last step
         # along with its next observation; by default it keeps the first step's flags, and a

@@ -1,0 +1,174 @@
+"""DQN's bootstrap value: ``TargetForwardTD0`` against TorchRL's own ``TD0Estimator``.
+
+The harness replaces DQNLoss's TD(0) estimator (not double) by one that runs a copy of the
+Q-network holding the target parameter tensors, instead of swapping them into the actor. Every
+test compares its value target with the one TorchRL's estimator computes from the same loss,
+batch and target parameters, exactly (``torch.equal``), through the things that change the
+target parameters or how the network computes: updates and hard target syncs, n-step returns,
+a dueling head, train-mode dropout and spectral norm, a reset, replaced target tensors,
+eval mode and a checkpoint restore.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives.value import TD0Estimator
+
+from harness.agents import DQNAgent, DQNConfig
+from harness.agents.dqn import TargetForwardTD0
+from harness.checkpoint import restore, state_of
+from harness.critics import MLPCritic, MLPCriticConfig
+from harness.regularizers import build_regularizers
+from harness.suite import ComponentSpec
+
+OBS = 3
+ACTIONS = 2
+ROWS = 64
+
+
+def regularizer(name: str, **params: object) -> ComponentSpec:
+    return ComponentSpec(id=name, label=name, params=params)
+
+
+def make_agent(*, regularizers: list[ComponentSpec] = (), **params: object) -> DQNAgent:
+    torch.manual_seed(0)
+    config = DQNConfig(batch_size=16, learning_starts=0, target_update_frames=20,
+                       train_every_frames=10, **params)
+    body = MLPCritic(MLPCriticConfig(hidden=[16, 8]), (OBS,))
+    return DQNAgent(config, body, (OBS,), ACTIONS, total_frames=1_000, seed=0,
+                    regularizers=build_regularizers(regularizers))
+
+
+def transitions(seed: int = 1, n_step: int = 1) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    terminated = torch.rand(ROWS, 1, generator=g) < 0.2
+    batch = TensorDict({
+        "observation": torch.randn(ROWS, OBS, generator=g),
+        "action": torch.randint(0, ACTIONS, (ROWS,), generator=g),
+        "next": {"observation": torch.randn(ROWS, OBS, generator=g),
+                 "reward": torch.randn(ROWS, 1, generator=g),
+                 "terminated": terminated, "truncated": torch.zeros_like(terminated),
+                 "done": terminated.clone()},
+    }, batch_size=[ROWS])
+    if n_step > 1:
+        batch.set("steps_to_next_obs", torch.randint(1, n_step + 1, (ROWS, 1), generator=g))
+    return batch
+
+
+def torchrl_estimator(agent: DQNAgent) -> TD0Estimator:
+    fast = agent.loss.value_estimator
+    assert isinstance(fast, TargetForwardTD0)
+    default = TD0Estimator(gamma=float(fast.gamma), value_network=agent.loss.value_network)
+    default.set_keys(**dataclasses.asdict(fast.tensor_keys))
+    return default
+
+
+def assert_same_target(agent: DQNAgent, batch: TensorDict) -> None:
+    """Both estimators' value targets from the same loss state (a train-mode spectral norm
+    updates its power-iteration vectors in each forward) and the same torch seed."""
+    params = agent.loss.target_value_network_params
+    state = copy.deepcopy(agent.loss.state_dict())
+    targets = []
+    for estimator in (agent.loss.value_estimator, torchrl_estimator(agent)):
+        agent.loss.load_state_dict(state)
+        torch.manual_seed(7)
+        with torch.no_grad():
+            targets.append(estimator.value_estimate(batch.clone(), target_params=params))
+    assert torch.equal(targets[0], targets[1])
+
+
+def train(agent: DQNAgent, updates: int) -> None:
+    if not len(agent.buffer):
+        agent.buffer.extend(transitions(seed=2))
+    for _ in range(updates):
+        agent.update()
+
+
+def test_the_agent_installs_it_only_for_dqn_loss_without_double() -> None:
+    assert isinstance(make_agent().loss.value_estimator, TargetForwardTD0)
+    assert not isinstance(make_agent(double=True).loss.value_estimator, TargetForwardTD0)
+
+
+def test_the_copy_is_not_part_of_the_loss_state() -> None:
+    agent = make_agent()
+    default_keys = set(make_agent().loss.state_dict())
+    agent.loss.make_value_estimator(gamma=0.99)
+    assert set(agent.loss.state_dict()) == default_keys
+
+
+@pytest.mark.parametrize("params", [{}, {"dueling": True}, {"n_step": 3}],
+                         ids=["mlp", "dueling", "n_step"])
+def test_same_target_before_and_after_updates_and_target_syncs(params: dict) -> None:
+    agent = make_agent(**params)
+    batch = transitions(n_step=params.get("n_step", 1))
+    assert_same_target(agent, batch)
+    # target_update_frames / train_every_frames = 2: a hard sync every second update
+    for _ in range(3):
+        train(agent, 3)
+        assert_same_target(agent, batch)
+    online = agent.loss.value_network_params.get(("module", "0", "module"))
+    target = agent.loss.target_value_network_params.get(("module", "0", "module"))
+    assert not (online == target).all()  # the last update was not a sync: the test can tell
+
+
+def test_same_target_with_train_mode_dropout_and_spectral_norm() -> None:
+    agent = make_agent(regularizers=[regularizer("dropout", rate=0.5),
+                                     regularizer("spectral_norm")])
+    train(agent, 4)
+    batch = transitions()
+    assert_same_target(agent, batch)
+    agent.qnet.eval()
+    assert_same_target(agent, batch)
+
+
+def test_same_target_after_a_reset_and_after_the_target_tensors_are_replaced() -> None:
+    agent = make_agent(regularizers=[regularizer("reset", every_frames=10)])
+    train(agent, 3)
+    agent.regularizers.on_frames(agent, 20)
+    batch = transitions()
+    assert_same_target(agent, batch)
+    params = agent.loss.target_value_network_params
+    key = ("module", "0", "module", "head", "q", "bias")
+    params.set(key, params.get(key) + 1.0, inplace=False)
+    assert_same_target(agent, batch)
+
+
+def test_same_target_after_a_checkpoint_restore() -> None:
+    agent = make_agent()
+    train(agent, 5)
+    state = state_of(agent)
+    restored = make_agent()
+    restore(restored, state)
+    batch = transitions()
+    assert_same_target(restored, batch)
+    torch.manual_seed(7)
+    with torch.no_grad():
+        expected = agent.loss.value_estimator.value_estimate(
+            batch.clone(), target_params=agent.loss.target_value_network_params)
+    assert_same_target(agent, batch)
+    torch.manual_seed(7)
+    with torch.no_grad():
+        got = restored.loss.value_estimator.value_estimate(
+            batch.clone(), target_params=restored.loss.target_value_network_params)
+    assert torch.equal(expected, got)
+
+
+@pytest.mark.parametrize("regularizers", [[], [regularizer("dropout", rate=0.5),
+                                              regularizer("spectral_norm")]],
+                         ids=["mlp", "dropout+spectral_norm"])
+def test_training_takes_the_same_steps_as_with_torchrl_s_estimator(
+        regularizers: list[ComponentSpec]) -> None:
+    losses = []
+    for fast in (True, False):
+        agent = make_agent(regularizers=regularizers)
+        if not fast:
+            agent.loss.make_value_estimator(gamma=agent.config.gamma)
+        torch.manual_seed(3)
+        agent.buffer.extend(transitions(seed=2))
+        losses.append([agent.update() for _ in range(12)])
+    assert losses[0] == losses[1]
