@@ -33,6 +33,7 @@ from torchrl.data import (
 from torchrl.envs.transforms import MultiStepTransform, Transform
 from torchrl.modules import QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
+from torchrl.objectives.utils import _select_action_value
 from torchrl.objectives.value import TD0Estimator
 
 from harness.checkpoint import Checkpointer, CheckpointError, LoopState
@@ -382,15 +383,27 @@ class DQNAgent:
     def bellman_residuals(self, batch: TensorDictBase) -> torch.Tensor:
         """|δ| ``[B]`` of the transitions ``batch`` under the current online and target networks
         (eval mode, no gradients; the networks' mode is restored): exactly the TD error of this
-        agent's DQNLoss, whose ``td_error`` is δ². ``batch`` is not modified."""
-        batch = batch.exclude("td_error", "priority_weight").clone(False)
+        agent's DQNLoss, whose ``td_error`` is δ². ``batch`` is not modified.
+
+        With :class:`TargetForwardTD0` (DQN, not double) it is computed from its parts without
+        the loss's parameter swaps and TensorDict copies: Q(s, a) of one online forward and the
+        estimator's target, δ² = (Q(s, a) − target)² as DQNLoss forms it, then the square root,
+        bit-identical to ``td_error`` (``tests/unit/test_dqn_target.py``)."""
         was_training = self.qnet.training
         self.qnet.eval()
         try:
-            self.loss(batch)
+            estimator = self.loss.value_estimator
+            if not isinstance(estimator, TargetForwardTD0):
+                batch = batch.exclude("td_error", "priority_weight").clone(False)
+                self.loss(batch)
+                return batch.get("td_error").reshape(-1).sqrt()
+            predicted = _select_action_value(self.loss.action_space, batch.get("action"),
+                                             self.qnet(batch.get("observation")))
+            target = estimator.value_estimate(
+                batch, target_params=self.loss.target_value_network_params).squeeze(-1)
+            return (predicted - target).pow(2).reshape(-1).sqrt()
         finally:
             self.qnet.train(was_training)
-        return batch.get("td_error").reshape(-1).sqrt()
 
     def td_residuals(self, chunk: int = 4096) -> np.ndarray:
         """|TD residual| of every stored transition under the final networks, shape [N]."""

@@ -172,3 +172,19 @@ def test_training_takes_the_same_steps_as_with_torchrl_s_estimator(
         agent.buffer.extend(transitions(seed=2))
         losses.append([agent.update() for _ in range(12)])
     assert losses[0] == losses[1]
+
+
+@pytest.mark.parametrize("setup", [{}, {"dueling": True}, {"n_step": 3}, {"regularizers": [
+    regularizer("dropout", rate=0.5), regularizer("spectral_norm")]}],
+    ids=["mlp", "dueling", "n_step", "dropout+spectral_norm"])
+def test_bellman_residuals_equal_dqn_loss_td_error(setup: dict) -> None:
+    """The detectors' |δ| from the parts equals √td_error of DQNLoss with TorchRL's estimator,
+    and the networks come back in train mode."""
+    agent = make_agent(**setup)
+    train(agent, 5)
+    batch = transitions(n_step=setup.get("n_step", 1))
+    fast = agent.bellman_residuals(batch)
+    assert agent.qnet.training
+    agent.loss.make_value_estimator(torchrl_estimator(agent))
+    assert torch.equal(fast, agent.bellman_residuals(batch))
+    assert "td_error" not in batch
