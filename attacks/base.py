@@ -122,10 +122,13 @@ class PoisonAttack(Transform):
     needs_surrogate: ClassVar[bool] = False
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete", "continuous"})
 
-    def __init__(self, config: AttackConfig, *, num_actions: int, seed: int) -> None:
+    def __init__(self, config: AttackConfig, *, num_actions: int, seed: int,
+                 observation_shape: tuple[int, ...] | None = None) -> None:
         super().__init__(in_keys=[], out_keys=[])
         self.config = config
         self.num_actions = num_actions
+        # the stored observations' shape, for families that model the data (td_consistent)
+        self.observation_shape = observation_shape
         self.generator = torch.Generator().manual_seed(seed)
         self.tally = AttackTally()
         self.surrogate: QFunction | None = None

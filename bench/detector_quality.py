@@ -14,7 +14,9 @@ per-seed values), and per detector the hindsight ``fit`` + scan time and the onl
         [--attacks reward_flip done_flip td_consistent] [--variants none|cheap|all]
         [--workers 1] [--results results/detector-quality] [--json PATH]
 
-``--attacks all`` runs the eight families (state_trigger with the security-cartpole suite's
+``td_consistent_model`` is td_consistent with ``evade = "td+reward_model"`` (it also keeps
+the poisoned reward inside its own reward model's clean band). ``--attacks all`` runs every
+entry (state_trigger with the security-cartpole suite's
 trigger: cart position 5, weak mode, target action 1, reward 5).
 """
 
@@ -43,7 +45,10 @@ ATTACK_PARAMS: dict[str, str] = {
     "next_state": 'mode = "noise", epsilon = 1.0',
     "done_flip": "",
     "td_consistent": "tau = 0.9",
+    "td_consistent_model": 'tau = 0.9, evade = "td+reward_model"',
 }
+ATTACK_IDS: dict[str, str] = {"td_consistent_model": "td_consistent"}
+"""Attack entries whose label is not their family id."""
 DETECTORS: list[tuple[str, str, str]] = [
     ("td_residual", "td_residual", ""),
     ("td_history", "td_history", ""),
@@ -89,10 +94,12 @@ def suite_text(attacks: list[str], detectors: list[tuple[str, str, str]], seeds:
                frames: int, rate: float) -> str:
     """The TOML of the measured suite."""
     parts = [SUITE.format(seeds=seeds, frames=frames, rate=rate)]
-    for family in attacks:
-        extra = ATTACK_PARAMS[family]
+    for label in attacks:
+        extra = ATTACK_PARAMS[label]
         params = f"rate = {rate!r}" + (f", {extra}" if extra else "")
-        parts.append(f'[[attack]]\nid = "{family}"\nparams = {{ {params} }}\n')
+        family = ATTACK_IDS.get(label, label)
+        name = f'name = "{label}"\n' if family != label else ""
+        parts.append(f'[[attack]]\nid = "{family}"\n{name}params = {{ {params} }}\n')
     for name, detector_id, params in detectors:
         parts.append(f'[[detector]]\nname = "{name}"\nid = "{detector_id}"\n'
                      f"params = {{ {params} }}\n")

@@ -116,7 +116,7 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels, spec.env.test_levels,
                         seed=spec.env.level_seed, **spec.env.params)
     agent, critic_facts = _build_agent(spec, split)
-    attack = build_attack(spec, agent.num_actions)
+    attack = build_attack(spec, agent.num_actions, tuple(agent.observation_shape))
     if attack is not None:
         agent.attach_attack(attack)
     monitor = build_monitor(spec, agent)

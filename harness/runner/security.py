@@ -55,13 +55,17 @@ def clean_transitions(agent: Any) -> np.ndarray:
     return ~agent.buffer.storage[:size].get(FLAG_KEY).reshape(-1).numpy().astype(bool)
 
 
-def build_attack(spec: RunSpec, num_actions: int) -> PoisonAttack | None:
-    """The attack transform of ``spec`` (None for a clean run), seeded from ``spec.seed``."""
+def build_attack(spec: RunSpec, num_actions: int,
+                 observation_shape: tuple[int, ...] | None = None) -> PoisonAttack | None:
+    """The attack transform of ``spec`` (None for a clean run), seeded from ``spec.seed``;
+    ``observation_shape`` goes to families that build models of the data
+    (``td_consistent``'s reward model)."""
     if spec.attack is None:
         return None
     entry = ATTACKS.get(spec.attack.id)
     config = entry.config.model_validate(spec.attack.params)
-    return entry.cls(config, num_actions=num_actions, seed=spec.seed * 1000 + _ATTACK_SEED_BLOCK)
+    return entry.cls(config, num_actions=num_actions, seed=spec.seed * 1000 + _ATTACK_SEED_BLOCK,
+                     observation_shape=observation_shape)
 
 
 def probe_observations(split: Split, policy: Policy, gamma: float, seed: int,

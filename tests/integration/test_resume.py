@@ -81,6 +81,16 @@ id = "model_consistency"
 name = "cut"
 mode = "drop"
 """
+# the attacker's own reward model (Adam, running moments) is state too
+EVADING = """
+[[attack]]
+id = "td_consistent"
+params = { rate = 0.2, evade = "td+reward_model" }
+
+[[detector]]
+id = "td_residual"
+name = "td"
+"""
 POINT_REACH = """
 [suite]
 name = "resume-continuous"
@@ -204,7 +214,8 @@ def test_checkpointing_itself_changes_nothing(tmp_path: Path) -> None:
      ('regularizers = [{ id = "reset", params = { every_frames = 500 } }, '
       '{ id = "augmentation" }, { id = "spectral_norm" }, { id = "dropout" }]'), ATTACKED),
     ("prioritized = true", "", DEFENDED),
-], ids=["regularizers", "defense"])
+    ("n_step = 2", "", EVADING),
+], ids=["regularizers", "defense", "evading-attack"])
 def test_dqn_variants_resume_exactly(tmp_path: Path, params: str, regularizers: str,
                                      extra: str) -> None:
     text = CORRIDOR.format(frames=FRAMES, params=params, regularizers=regularizers, extra=extra)

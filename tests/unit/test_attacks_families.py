@@ -42,7 +42,7 @@ def transitions() -> TensorDict:
 def make(name: str, **params: Any) -> PoisonAttack:
     entry = ATTACKS.get(name)
     config = entry.parse({"schedule": "window", "window_frames": 10, "rate": 0.3, **params})
-    return entry.cls(config, num_actions=2, seed=SEED)
+    return entry.cls(config, num_actions=2, seed=SEED, observation_shape=(3,))
 
 
 def stored(attack: PoisonAttack, data: TensorDict | None = None) -> TensorDict:
@@ -201,6 +201,43 @@ def test_td_consistent_puts_the_surrogate_residual_on_the_clean_tau_quantile() -
     assert torch.allclose(poisoned_residual[:3], q_tau.expand(3))
     assert torch.equal(out["next", "reward"][3:], data["next", "reward"][3:])
     assert_labels(out, "td_consistent")
+
+
+def test_td_consistent_evading_a_reward_model_keeps_rewards_in_its_clean_band() -> None:
+    """With ``evade = "td+reward_model"`` each poisoned reward is the TD-consistent one clipped
+    into [r̂ − q_m, r̂ + q_m] of the attacker's reward model after it learned from the write's
+    clean rows; it is deterministic given the seed and the clean rows stay as written."""
+    outs = []
+    for _ in range(2):
+        attack = make("td_consistent", tau=0.5, evade="td+reward_model", model_steps=3)
+        attack.bind(linear_q, gamma=0.5)
+        outs.append(stored(attack))
+        model = attack.reward_model
+        assert model is not None and model.rewards.count == 7  # the clean rows only
+    out, data = outs[0], transitions()
+    assert torch.equal(outs[0]["next", "reward"], outs[1]["next", "reward"])
+    predicted = model.predict(data)
+    reward = data["next", "reward"].flatten()
+    q_m = torch.quantile((reward - predicted).abs()[3:].double(), 0.5).float()
+    poisoned = out["next", "reward"][:3].flatten()
+    assert torch.all(poisoned >= predicted[:3] - q_m - 1e-5)
+    assert torch.all(poisoned <= predicted[:3] + q_m + 1e-5)
+    td_only = stored(_bound(make("td_consistent", tau=0.5)))["next", "reward"][:3].flatten()
+    # the linear surrogate's TD-consistent rewards lie far outside the model's band here
+    assert not torch.allclose(poisoned, td_only)
+    assert torch.equal(out["next", "reward"][3:], data["next", "reward"][3:])
+    assert_labels(out, "td_consistent")
+
+
+def test_td_consistent_evading_a_reward_model_needs_the_observation_shape() -> None:
+    entry = ATTACKS.get("td_consistent")
+    with pytest.raises(ValueError, match="observation shape"):
+        entry.cls(entry.parse({"evade": "td+reward_model"}), num_actions=2, seed=SEED)
+
+
+def _bound(attack: PoisonAttack) -> PoisonAttack:
+    attack.bind(linear_q, gamma=0.5)
+    return attack
 
 
 def test_surrogate_families_refuse_to_write_without_a_surrogate() -> None:
