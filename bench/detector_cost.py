@@ -12,7 +12,9 @@ process.
     after training). Medians over ``--repeats``; ratio = scan / reference.
 (b) **Online.** The quickstart DQN, seed 0, trained for ``--frames`` frames twice per repeat,
     in turn: without detectors, and with each detector scoring every written and every sampled
-    batch (``harness.detectors.online``). Ratio = training seconds with / without.
+    batch (``harness.detectors.online``). Ratio = training seconds with / without, of the
+    medians, and the median of each repeat's paired ratio (the detector's run against the run
+    without detectors just before it).
 
 Usage (from the repository root)::
 
@@ -164,7 +166,12 @@ def main() -> None:
     print(f"{'no detectors':<40} {base:8.2f} s   1.00x")
     for name in names:
         seconds = statistics.median(runs[name])
-        print(f"{name:<40} {seconds:8.2f} s   {seconds / base:5.2f}x")
+        # each repeat's ratio against the run without detectors just before it: machine
+        # noise drifts over minutes, and the paired ratio cancels most of it
+        paired = [with_ / without for with_, without in zip(runs[name], runs["none"],
+                                                             strict=True)]
+        print(f"{name:<40} {seconds:8.2f} s   {seconds / base:5.2f}x   paired: median "
+              f"{statistics.median(paired):.3f}x ({min(paired):.3f}-{max(paired):.3f})")
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ from torchrl.data import (
     TensorDictReplayBuffer,
 )
 from torchrl.envs.transforms import MultiStepTransform, Transform
-from torchrl.modules import QValueActor
+from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 from torchrl.objectives.utils import _select_action_value
 from torchrl.objectives.value import TD0Estimator
@@ -143,6 +143,22 @@ class TargetForwardTD0(TD0Estimator):
         return q.max(dim=-1, keepdim=True).values
 
 
+_MODE_FREE_MODULES: tuple[type[nn.Module], ...] = (
+    nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.Identity, nn.Flatten, nn.LayerNorm, nn.Sequential,
+    nn.ModuleList)
+
+
+def mode_free(module: nn.Module) -> bool:
+    """Whether ``module`` computes the same in train and eval mode: every submodule is one of
+    the harness's Q-network containers or a layer whose forward never reads ``training``
+    (no dropout, batch norm or parametrization such as spectral norm)."""
+    from harness.critics.heads import DuelingHead, LinearQHead, QNetwork
+    from harness.critics.mlp import MLPCritic
+
+    known = (*_MODE_FREE_MODULES, QNetwork, LinearQHead, DuelingHead, MLPCritic, MLP)
+    return all(type(m) in known for m in module.modules())
+
+
 class DivergedError(RuntimeError):
     """The loss became NaN or infinite."""
 
@@ -208,6 +224,7 @@ class DQNAgent:
         self.attack: Transform | None = None
         self.monitor: TransitionMonitor | None = None
         self._frames_seen = 0
+        self._mode_free: bool | None = None  # mode_free(self.qnet), on first use
 
     def _build_network_and_loss(self, body: nn.Module) -> tuple[nn.Module, DQNLoss]:
         """The Q-network on ``body`` (regularizer layers in) and its TorchRL DQNLoss, over a
@@ -354,7 +371,10 @@ class DQNAgent:
         self._anneal_beta(frame)
 
     def after_chunk(self, frame: int) -> None:
-        """Runs after each chunk's updates: the regularizers' frame hooks (resets)."""
+        """Runs after each chunk's updates: the monitor's bookkeeping of their sampled batches
+        (``TransitionMonitor.flush``), then the regularizers' frame hooks (resets)."""
+        if self.monitor is not None:
+            self.monitor.flush()
         self.regularizers.on_frames(self, frame)
 
     def extra_curves(self, curves: list[tuple[int, str, float]], frame: int) -> None:
@@ -388,9 +408,14 @@ class DQNAgent:
         With :class:`TargetForwardTD0` (DQN, not double) it is computed from its parts without
         the loss's parameter swaps and TensorDict copies: Q(s, a) of one online forward and the
         estimator's target, δ² = (Q(s, a) − target)² as DQNLoss forms it, then the square root,
-        bit-identical to ``td_error`` (``tests/unit/test_dqn_target.py``)."""
+        bit-identical to ``td_error`` (``tests/unit/test_dqn_target.py``). A Q-network made
+        only of modules that compute alike in both modes (:func:`mode_free`) is not switched:
+        the switch is a recursive ``Module.train`` call per module, ~0.15 ms here."""
+        if self._mode_free is None:
+            self._mode_free = mode_free(self.qnet)
         was_training = self.qnet.training
-        self.qnet.eval()
+        if not self._mode_free:
+            self.qnet.eval()
         try:
             estimator = self.loss.value_estimator
             if not isinstance(estimator, TargetForwardTD0):
@@ -403,7 +428,8 @@ class DQNAgent:
                 batch, target_params=self.loss.target_value_network_params).squeeze(-1)
             return (predicted - target).pow(2).reshape(-1).sqrt()
         finally:
-            self.qnet.train(was_training)
+            if not self._mode_free:
+                self.qnet.train(was_training)
 
     def td_residuals(self, chunk: int = 4096) -> np.ndarray:
         """|TD residual| of every stored transition under the final networks, shape [N]."""

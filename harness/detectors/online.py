@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from attacks.base import FLAG_KEY, POISON
+from attacks.base import FLAG_KEY
 from harness.detectors.base import Detector, without_labels
 
 MODIFIED_Z_SCALE = 0.6745
@@ -117,15 +117,18 @@ class _DetectorTrace:
                before_use: np.ndarray) -> None:
         """Scores [n] of ``serials`` [n] at ``frame``; ``before_use`` [n] marks those not yet
         used in an update (their pre-use maximum takes this score)."""
-        pre = self.pre_use.data
-        pre[serials[before_use]] = np.fmax(pre[serials[before_use]], scores[before_use])
+        if before_use.any():
+            pre = self.pre_use.data
+            unused = serials[before_use]
+            pre[unused] = np.fmax(pre[unused], scores[before_use])
         # a serial may appear twice in one sampled batch: np.maximum.at handles repeats
         best = self.running_max.data
         rose = scores > best[serials]
         if rose.any():
-            self.events.append((serials[rose], np.full(int(rose.sum()), frame, dtype=np.int64),
-                                scores[rose]))
-            np.maximum.at(best, serials[rose], scores[rose])
+            risen, risen_scores = serials[rose], scores[rose]
+            self.events.append((risen, np.full(risen.size, frame, dtype=np.int64),
+                                risen_scores))
+            np.maximum.at(best, risen, risen_scores)
 
     def arrays(self, size: int) -> dict[str, torch.Tensor]:
         if self.events:
@@ -166,6 +169,9 @@ class TransitionMonitor:
         self._traces = {label: _DetectorTrace() for label in self.detectors}
         self.defense_seconds = 0.0
         self._defense_counts = np.zeros(4, dtype=np.int64)  # sampled, flagged, poisoned, hit
+        # sampled batches' scores not yet recorded (flush): label, serials, scores, frame,
+        # before-use flags
+        self._pending: list[tuple[str, np.ndarray, torch.Tensor, int, np.ndarray]] = []
 
     @property
     def written(self) -> int:
@@ -178,8 +184,26 @@ class TransitionMonitor:
         for trace in self._traces.values():
             trace.ensure(size)
 
+    def flush(self) -> None:
+        """Record the sampled batches' scores taken since the last flush, in their order.
+
+        ``on_sample`` takes its scores at once (with the networks of that update) but leaves
+        their bookkeeping here: run right after the DQN update, the same numpy work costs
+        about 4× as much as in one loop over a chunk's batches (measured in README
+        "Measured: costs"). The agents flush after each chunk's updates, before a checkpoint;
+        ``on_write`` and every reader of the traces flush first, so the order of records, and
+        every result, is that of recording at once.
+        """
+        pending, self._pending = self._pending, []
+        for label, serials, scores, frame, before_use in pending:
+            start = time.perf_counter()
+            trace = self._traces[label]
+            trace.record(serials, _numpy(scores), frame, before_use)
+            trace.seconds += time.perf_counter() - start
+
     def on_write(self, stored: TensorDictBase, slots: torch.Tensor, frame: int) -> None:
         """The transitions ``stored`` [n] just written to storage ``slots`` [n] at ``frame``."""
+        self.flush()
         slots_np = torch.as_tensor(slots).reshape(-1).numpy()
         n = slots_np.size
         serials = np.arange(self._count, self._count + n, dtype=np.int64)
@@ -224,14 +248,16 @@ class TransitionMonitor:
         serials = self._slot_serial[slots]
         first_use = self._first_use.data
         before_use = first_use[serials] < 0
-        view = batch.exclude(POISON, "td_error")  # labels removed, as without_labels does
+        # labels removed, as without_labels does (a shallow copy only when there are labels:
+        # the residual key then goes on the sampled batch itself, which the update discards)
+        view = without_labels(batch)
         if residuals is not None:
             view.set(RESIDUAL_KEY, residuals.reshape(view.batch_size))
         for label, detector in self.detectors.items():
             start = time.perf_counter()
             if "sample" in detector.scores_at:
-                scores = _numpy(detector.score(view))
-                self._traces[label].record(serials, scores, frame, before_use)
+                self._pending.append((label, serials, detector.score(view), frame,
+                                      before_use))
             detector.observe_sample(view)
             self._traces[label].seconds += time.perf_counter() - start
         first_use[serials[before_use]] = frame
@@ -260,6 +286,7 @@ class TransitionMonitor:
 
     def seconds(self, label: str) -> float:
         """Wall time spent on ``label``'s online scoring and learning."""
+        self.flush()
         return self._traces[label].seconds
 
     def defense_metrics(self) -> dict[str, float]:
@@ -283,6 +310,7 @@ class TransitionMonitor:
         ``detectors[label]`` holds ``pre_use`` [S] (NaN: not scored before use) and the record
         events ``event_serial``, ``event_frame``, ``event_score`` [E].
         """
+        self.flush()
         size = self._count
         return {
             "write_frame": torch.from_numpy(self._write_frame.data[:size].copy()),

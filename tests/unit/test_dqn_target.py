@@ -20,7 +20,7 @@ from tensordict import TensorDict
 from torchrl.objectives.value import TD0Estimator
 
 from harness.agents import DQNAgent, DQNConfig
-from harness.agents.dqn import TargetForwardTD0
+from harness.agents.dqn import TargetForwardTD0, mode_free
 from harness.checkpoint import restore, state_of
 from harness.critics import MLPCritic, MLPCriticConfig
 from harness.regularizers import build_regularizers
@@ -188,3 +188,10 @@ def test_bellman_residuals_equal_dqn_loss_td_error(setup: dict) -> None:
     agent.loss.make_value_estimator(torchrl_estimator(agent))
     assert torch.equal(fast, agent.bellman_residuals(batch))
     assert "td_error" not in batch
+
+
+def test_only_networks_that_compute_alike_in_both_modes_skip_the_mode_switch() -> None:
+    assert mode_free(make_agent().qnet)
+    assert mode_free(make_agent(dueling=True).qnet)
+    for name in ("dropout", "spectral_norm"):
+        assert not mode_free(make_agent(regularizers=[regularizer(name)]).qnet)
