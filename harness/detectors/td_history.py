@@ -28,7 +28,7 @@ residual alone); ``td_residual`` at the end of training got 0.838 / 0.978 / 0.84
 A written batch is scored with its own write-time |δ| (the monitor runs ``observe_write``
 before it scores the write), a sampled batch with the history *before* that sample (it scores,
 then calls ``observe_sample``). Online cost: the write-time |δ| of every written batch (one
-``bellman_residuals`` call per write) and an indexed update per sampled batch, which reuses the
+``bellman_residuals`` call per write, which its write-time score reuses) and an indexed update per sampled batch, which reuses the
 residuals of the agent's own loss (``harness.detectors.online.RESIDUAL_KEY``).
 """
 
@@ -96,6 +96,7 @@ class TDHistoryDetector(Detector):
         super().__init__(config, agent)
         # float32 per storage slot: 40 MB for a 10M-transition buffer
         self.history = torch.full((int(agent.config.buffer_size),), float("nan"))
+        self._written: tuple[TensorDictBase | None, torch.Tensor] = (None, torch.zeros(0))
 
     def residuals(self, batch: TensorDictBase) -> torch.Tensor:
         """|δ| ``[B]`` under the current networks; reuses the agent's own on a sampled batch."""
@@ -105,7 +106,10 @@ class TDHistoryDetector(Detector):
         return self.agent.bellman_residuals(without_labels(batch)).to(torch.float32)
 
     def observe_write(self, batch: TensorDictBase, slots: torch.Tensor) -> None:
-        self.history[torch.as_tensor(slots).reshape(-1)] = self.residuals(batch)
+        residuals = self.residuals(batch)
+        self.history[torch.as_tensor(slots).reshape(-1)] = residuals
+        # the monitor scores the same written batch next: its |δ| is this one
+        self._written = (batch, residuals)
 
     def observe_sample(self, batch: TensorDictBase) -> None:
         # a slot drawn twice in one batch gets the same update twice (same old value, same |δ|)
@@ -117,7 +121,8 @@ class TDHistoryDetector(Detector):
         """h ``[B]`` of the batch's slots, the current |δ| where a slot was never observed."""
         index = batch.get("index", None)
         if index is None:
-            return self.residuals(batch)
+            written, residuals = self._written
+            return residuals if batch is written else self.residuals(batch)
         scores = self.history[index.reshape(-1)].clone()
         missing = torch.isnan(scores)
         if bool(missing.any()):
