@@ -169,9 +169,8 @@ class TransitionMonitor:
         self._traces = {label: _DetectorTrace() for label in self.detectors}
         self.defense_seconds = 0.0
         self._defense_counts = np.zeros(4, dtype=np.int64)  # sampled, flagged, poisoned, hit
-        # sampled batches' scores not yet recorded (flush): label, serials, scores, frame,
-        # before-use flags
-        self._pending: list[tuple[str, np.ndarray, torch.Tensor, int, np.ndarray]] = []
+        # sampled batches not yet recorded (flush): storage slots, frame, (label, scores)
+        self._pending: list[tuple[torch.Tensor, int, list[tuple[str, torch.Tensor]]]] = []
 
     @property
     def written(self) -> int:
@@ -188,18 +187,24 @@ class TransitionMonitor:
         """Record the sampled batches' scores taken since the last flush, in their order.
 
         ``on_sample`` takes its scores at once (with the networks of that update) but leaves
-        their bookkeeping here: run right after the DQN update, the same numpy work costs
+        their bookkeeping here (the serials of the slots, which transitions were not used
+        before, the pre-use maxima and record events): run right after the DQN update, the same numpy work costs
         about 4× as much as in one loop over a chunk's batches (measured in README
         "Measured: costs"). The agents flush after each chunk's updates, before a checkpoint;
         ``on_write`` and every reader of the traces flush first, so the order of records, and
         every result, is that of recording at once.
         """
         pending, self._pending = self._pending, []
-        for label, serials, scores, frame, before_use in pending:
-            start = time.perf_counter()
-            trace = self._traces[label]
-            trace.record(serials, _numpy(scores), frame, before_use)
-            trace.seconds += time.perf_counter() - start
+        first_use = self._first_use.data
+        for index, frame, scored in pending:
+            serials = self._slot_serial[index.reshape(-1).numpy()]
+            before_use = first_use[serials] < 0
+            for label, scores in scored:
+                start = time.perf_counter()
+                trace = self._traces[label]
+                trace.record(serials, _numpy(scores), frame, before_use)
+                trace.seconds += time.perf_counter() - start
+            first_use[serials[before_use]] = frame
 
     def on_write(self, stored: TensorDictBase, slots: torch.Tensor, frame: int) -> None:
         """The transitions ``stored`` [n] just written to storage ``slots`` [n] at ``frame``."""
@@ -244,23 +249,21 @@ class TransitionMonitor:
             Loss weights [B]: the batch's ``priority_weight`` (1 when absent) times the
             defense's weights; None when there is neither (the plain mean applies).
         """
-        slots = batch.get("index").reshape(-1).numpy()
-        serials = self._slot_serial[slots]
-        first_use = self._first_use.data
-        before_use = first_use[serials] < 0
         # labels removed, as without_labels does (a shallow copy only when there are labels:
         # the residual key then goes on the sampled batch itself, which the update discards)
         view = without_labels(batch)
         if residuals is not None:
             view.set(RESIDUAL_KEY, residuals.reshape(view.batch_size))
+        scored = []
         for label, detector in self.detectors.items():
             start = time.perf_counter()
             if "sample" in detector.scores_at:
-                self._pending.append((label, serials, detector.score(view), frame,
-                                      before_use))
+                scored.append((label, detector.score(view)))
             detector.observe_sample(view)
             self._traces[label].seconds += time.perf_counter() - start
-        first_use[serials[before_use]] = frame
+        # the storage slots of a sampled batch keep their occupants until the next write,
+        # which flushes first: the slot → serial lookups can wait for the flush too
+        self._pending.append((batch.get("index"), frame, scored))
         previous = batch.get(_WEIGHT_KEY, None)
         if self.defense is None:
             return None if previous is None else previous.detach().reshape(-1)
