@@ -225,6 +225,7 @@ class DQNAgent:
         self.monitor: TransitionMonitor | None = None
         self._frames_seen = 0
         self._mode_free: bool | None = None  # mode_free(self.qnet), on first use
+        self._reduces_loss = False  # attach_monitor: the update reduces the loss itself
 
     def _build_network_and_loss(self, body: nn.Module) -> tuple[nn.Module, DQNLoss]:
         """The Q-network on ``body`` (regularizer layers in) and its TorchRL DQNLoss, over a
@@ -265,10 +266,14 @@ class DQNAgent:
         right after each write and each sampled batch before its gradient step, and may set
         per-transition loss weights."""
         self.monitor = monitor
-        # the update then reduces DQNLoss's per-transition loss itself, with the monitor's
-        # weights (harness/detectors/online.py), exactly as TorchRL's weighted mean does
-        self.loss.reduction = "none"
-        self.loss.use_prioritized_weights = False
+        # with a defense (and with prioritized replay, whose weights the defense's multiply)
+        # the update reduces DQNLoss's per-transition loss itself, with the monitor's weights
+        # (harness/detectors/online.py), exactly as TorchRL's weighted mean does; otherwise
+        # DQNLoss's own mean is the loss, and the monitor only scores
+        self._reduces_loss = monitor.defense is not None or self.config.prioritized
+        if self._reduces_loss:
+            self.loss.reduction = "none"
+            self.loss.use_prioritized_weights = False
 
     # -- acting ------------------------------------------------------------------------------
 
@@ -337,15 +342,18 @@ class DQNAgent:
         return value
 
     def _monitored_loss(self, sample: TensorDictBase) -> torch.Tensor:
-        """The TD loss of a batch the monitor sees: DQNLoss per transition (its reduction is
-        ``"none"`` and it ignores ``priority_weight`` here), then the monitor scores the batch,
-        reusing the loss's |δ|, and returns the loss weights (priority weights times the
-        defense's), and the loss is TorchRL's weighted mean Σ w·ℓ / Σ w (the plain mean
-        without weights, as DQNLoss reduces)."""
+        """The TD loss of a batch the monitor sees. The monitor scores the batch, reusing the
+        loss's |δ|. Without a defense or prioritized replay the loss is DQNLoss's own mean.
+        Otherwise DQNLoss gives it per transition (its reduction is ``"none"`` and it ignores
+        ``priority_weight`` here), the monitor returns the loss weights (priority weights
+        times the defense's), and the loss is TorchRL's weighted mean Σ w·ℓ / Σ w."""
         assert self.monitor is not None
-        per_transition = self.loss(sample)["loss"].reshape(-1)
+        loss = self.loss(sample)["loss"]
         residuals = sample.get("td_error").detach().reshape(-1).sqrt()
         weights = self.monitor.on_sample(sample, self._frames_seen, residuals)
+        if not self._reduces_loss:
+            return loss  # DQNLoss's plain mean: no defense, no priority weights
+        per_transition = loss.reshape(-1)
         if weights is None:
             return per_transition.mean()
         weights = weights.to(per_transition.dtype)
