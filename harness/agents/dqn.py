@@ -95,7 +95,7 @@ class TargetForwardTD0(TD0Estimator):
     computes with the current target parameters; if the tensors are ever replaced, the copy is
     bound to the new ones. The copy mirrors the online network's train/eval mode, as the
     swapped-in actor does. Everything else (γⁿ of n-step transitions, the terminated mask,
-    the return) is TorchRL's; the value is bit-identical (``tests/unit/test_agents.py``).
+    the return) is TorchRL's; the value is bit-identical (``tests/unit/test_dqn_target.py``).
     """
 
     def __init__(self, *, gamma: float, value_network: nn.Module, qnet: nn.Module,

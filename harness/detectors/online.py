@@ -187,12 +187,12 @@ class TransitionMonitor:
         """Record the sampled batches' scores taken since the last flush, in their order.
 
         ``on_sample`` takes its scores at once (with the networks of that update) but leaves
-        their bookkeeping here (the serials of the slots, which transitions were not used
-        before, the pre-use maxima and record events): run right after the DQN update, the same numpy work costs
-        about 4× as much as in one loop over a chunk's batches (measured in README
-        "Measured: costs"). The agents flush after each chunk's updates, before a checkpoint;
-        ``on_write`` and every reader of the traces flush first, so the order of records, and
-        every result, is that of recording at once.
+        their bookkeeping here: the serials of the slots, which transitions were not used
+        before, the pre-use maxima and the record events. Run right after each DQN update,
+        the same numpy work costs about 4× as much as in one loop over a chunk's batches
+        (README "Measured: costs"). The agents flush after each chunk's updates, so nothing is
+        pending when a checkpoint is saved; ``on_write`` and every reader of the traces flush
+        first, so the order of records, and every result, is that of recording at once.
         """
         pending, self._pending = self._pending, []
         first_use = self._first_use.data

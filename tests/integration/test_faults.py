@@ -216,9 +216,13 @@ def test_sigint_mid_suite_keeps_the_finished_runs_and_exits_130(write_suite,
     script = Path(sys.executable).with_name("bellwether")
     command = [str(script)] if script.exists() else [sys.executable, "-m", "harness"]
     env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    # SIGINT at its default in the driver, as a command in a terminal has it: a pytest started
+    # as a background job of a non-interactive shell ignores SIGINT, and a child would inherit
+    # that (Python then installs no KeyboardInterrupt handler)
     driver = subprocess.Popen(
         [*command, "run", str(suite), "--results", str(results), "--workers", "2", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while _stored(results) == 0:
