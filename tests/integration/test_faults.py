@@ -218,11 +218,14 @@ def test_sigint_mid_suite_keeps_the_finished_runs_and_exits_130(write_suite,
     env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
     # SIGINT at its default in the driver, as a command in a terminal has it: a pytest started
     # as a background job of a non-interactive shell ignores SIGINT, and a child would inherit
-    # that (Python then installs no KeyboardInterrupt handler)
+    # that (Python then installs no KeyboardInterrupt handler). The shim resets it and execs
+    # the command in the same process.
+    shim = [sys.executable, "-c", "import os, signal, sys; signal.signal(signal.SIGINT, "
+            "signal.SIG_DFL); os.execv(sys.argv[1], sys.argv[1:])"]
     driver = subprocess.Popen(
-        [*command, "run", str(suite), "--results", str(results), "--workers", "2", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        [*shim, *command, "run", str(suite), "--results", str(results), "--workers", "2",
+         "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 120
         while _stored(results) == 0:
