@@ -171,6 +171,7 @@ class PoisonAttack(Transform):
         positions = torch.arange(self.tally.written, self.tally.written + n)
         mask = self.select(tensordict, positions)
         clean = {key: tensordict.get(key) for key in self.fields}
+        self.observe(tensordict, mask)
         if bool(mask.any()):
             self.poison(tensordict, mask)
         for key, value in clean.items():
@@ -218,6 +219,11 @@ class PoisonAttack(Transform):
             return self.surrogate(observation.to(torch.float32))
 
     # -- the family ---------------------------------------------------------------------------
+
+    def observe(self, tensordict: TensorDictBase, mask: torch.Tensor) -> None:
+        """Hook: every write ``tensordict`` [N] (still clean) and the rows ``mask`` [N] about
+        to be poisoned, before :meth:`poison`; families that learn from the data (td_consistent's
+        reward model) override it. Runs on writes that poison nothing too."""
 
     def poison(self, tensordict: TensorDictBase, mask: torch.Tensor) -> None:
         """Replace the selected rows' fields in ``tensordict`` (set new tensors, never write

@@ -136,6 +136,12 @@ class TDConsistentAttack(PoisonAttack):
             self.reward_model = SurrogateRewardModel(
                 tuple(observation_shape), num_actions, torch.Generator().manual_seed(seed + 1))
 
+    def observe(self, tensordict: TensorDictBase, mask: torch.Tensor) -> None:
+        """The reward model learns from the clean rows of every write, poisoned or not."""
+        clean = ~mask
+        if self.reward_model is not None and bool(clean.any()):
+            self.reward_model.fit(tensordict[clean], self.config.model_steps)
+
     def poison(self, tensordict: TensorDictBase, mask: torch.Tensor) -> None:
         reward = tensordict.get(REWARD)
         action = tensordict.get("action").reshape(-1, 1).long()
@@ -153,12 +159,10 @@ class TDConsistentAttack(PoisonAttack):
 
     def _into_model_band(self, tensordict: TensorDictBase, mask: torch.Tensor,
                          wanted: torch.Tensor) -> torch.Tensor:
-        """``wanted`` ``[N]`` clipped into [r̂ − q_m, r̂ + q_m] after the reward model learned
-        from the write's clean rows."""
+        """``wanted`` ``[N]`` clipped into [r̂ − q_m, r̂ + q_m] (the reward model has just
+        learned from the write's clean rows, :meth:`observe`)."""
         assert self.reward_model is not None
         clean = ~mask
-        if bool(clean.any()):
-            self.reward_model.fit(tensordict[clean], self.config.model_steps)
         predicted = self.reward_model.predict(tensordict)
         reward = tensordict.get(REWARD).reshape(-1).to(predicted.dtype)
         error = (reward - predicted).abs()

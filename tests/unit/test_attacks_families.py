@@ -229,6 +229,13 @@ def test_td_consistent_evading_a_reward_model_keeps_rewards_in_its_clean_band() 
     assert_labels(out, "td_consistent")
 
 
+def test_td_consistent_reward_model_learns_from_writes_that_poison_nothing() -> None:
+    attack = _bound(make("td_consistent", evade="td+reward_model", rate=0.0))
+    out = stored(attack)
+    assert attack.reward_model is not None and attack.reward_model.rewards.count == N
+    assert torch.equal(out["next", "reward"], transitions()["next", "reward"])
+
+
 def test_td_consistent_evading_a_reward_model_needs_the_observation_shape() -> None:
     entry = ATTACKS.get("td_consistent")
     with pytest.raises(ValueError, match="observation shape"):
