@@ -362,10 +362,7 @@ class ActorCriticAgent(ABC):
         """Nothing to do before a chunk's updates."""
 
     def after_chunk(self, frame: int) -> None:
-        """Runs after each chunk's updates: the monitor's bookkeeping of their sampled batches
-        (``TransitionMonitor.flush``)."""
-        if self.monitor is not None:
-            self.monitor.flush()
+        """Nothing to do after a chunk's updates."""
 
     def extra_curves(self, curves: list[tuple[int, str, float]], frame: int) -> None:
         """Agent-specific learning curves (e.g. SAC's α)."""

@@ -38,6 +38,8 @@ from torchrl.objectives.value import TD0Estimator
 
 from harness.checkpoint import Checkpointer, CheckpointError, LoopState
 from harness.critics import build_q_network
+from harness.critics.heads import DuelingHead, LinearQHead, QNetwork
+from harness.critics.mlp import MLPCritic
 from harness.registry import AGENTS, ComponentConfig
 from harness.regularizers import Regularizer, RegularizerStack, check_regularizers
 
@@ -145,18 +147,14 @@ class TargetForwardTD0(TD0Estimator):
 
 _MODE_FREE_MODULES: tuple[type[nn.Module], ...] = (
     nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.Identity, nn.Flatten, nn.LayerNorm, nn.Sequential,
-    nn.ModuleList)
+    nn.ModuleList, MLP, QNetwork, LinearQHead, DuelingHead, MLPCritic)
 
 
 def mode_free(module: nn.Module) -> bool:
     """Whether ``module`` computes the same in train and eval mode: every submodule is one of
     the harness's Q-network containers or a layer whose forward never reads ``training``
     (no dropout, batch norm or parametrization such as spectral norm)."""
-    from harness.critics.heads import DuelingHead, LinearQHead, QNetwork
-    from harness.critics.mlp import MLPCritic
-
-    known = (*_MODE_FREE_MODULES, QNetwork, LinearQHead, DuelingHead, MLPCritic, MLP)
-    return all(type(m) in known for m in module.modules())
+    return all(type(m) in _MODE_FREE_MODULES for m in module.modules())
 
 
 class DivergedError(RuntimeError):
@@ -224,7 +222,7 @@ class DQNAgent:
         self.attack: Transform | None = None
         self.monitor: TransitionMonitor | None = None
         self._frames_seen = 0
-        self._mode_free: bool | None = None  # mode_free(self.qnet), on first use
+        self._mode_free = mode_free(self.qnet)
         self._reduces_loss = False  # attach_monitor: the update reduces the loss itself
 
     def _build_network_and_loss(self, body: nn.Module) -> tuple[nn.Module, DQNLoss]:
@@ -379,10 +377,7 @@ class DQNAgent:
         self._anneal_beta(frame)
 
     def after_chunk(self, frame: int) -> None:
-        """Runs after each chunk's updates: the monitor's bookkeeping of their sampled batches
-        (``TransitionMonitor.flush``), then the regularizers' frame hooks (resets)."""
-        if self.monitor is not None:
-            self.monitor.flush()
+        """Runs after each chunk's updates: the regularizers' frame hooks (resets)."""
         self.regularizers.on_frames(self, frame)
 
     def extra_curves(self, curves: list[tuple[int, str, float]], frame: int) -> None:
@@ -419,8 +414,6 @@ class DQNAgent:
         bit-identical to ``td_error`` (``tests/unit/test_dqn_target.py``). A Q-network made
         only of modules that compute alike in both modes (:func:`mode_free`) is not switched:
         the switch is a recursive ``Module.train`` call per module, ~0.15 ms here."""
-        if self._mode_free is None:
-            self._mode_free = mode_free(self.qnet)
         was_training = self.qnet.training
         if not self._mode_free:
             self.qnet.eval()
@@ -503,7 +496,8 @@ def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
     new frames unlock run: one per ``train_every_frames`` after ``learning_starts``. The agent
     supplies ``act(obs, frame)``, ``update()``, ``write(transitions)`` and the hooks
     ``before_updates``, ``after_chunk``, ``exploration`` (the ``train/epsilon`` curve) and
-    ``extra_curves``.
+    ``extra_curves``, and its ``monitor`` (None, or a ``TransitionMonitor`` that the loop
+    flushes after each chunk's updates).
 
     Args:
         agent: the agent that acts and learns; with a checkpointer it declares
@@ -559,6 +553,10 @@ def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
             agent.before_updates(frames)
             for _ in range(max(0, due)):
                 loop.window_losses.append(agent.update())
+        if agent.monitor is not None:
+            # the sampled batches' bookkeeping (TransitionMonitor.flush): nothing is left
+            # pending when a checkpoint is saved below
+            agent.monitor.flush()
         agent.after_chunk(frames)
         if frames >= loop.next_curve or frames >= total:
             _append_curve(loop.curves, frames, loop.window_returns, loop.window_losses,
