@@ -11,9 +11,10 @@ A Bellman-residual detector calibrated on clean data therefore scores every pois
 transition at or below its clean τ-quantile. Q̂ is the surrogate given with ``bind``.
 
 With ``evade = "td+reward_model"`` the attacker also evades a model-consistency detector: it
-trains its own reward model r̂(s, a, s′, k) on the clean rows of every write (k the n-step
-count; the inputs standardised by running moments, the target by the rewards' moments, Huber
-loss, ``model_steps`` Adam steps per write, like ``model_consistency``'s reward part), takes
+trains its own reward model r̂(s, a, s′, k) on the clean rows of every write: the reward part
+of a one-member ``model_consistency`` (k the n-step count; the inputs standardised by running
+moments, the target by the rewards' moments, Huber loss, ``model_steps`` Adam steps per write),
+the defender's model family trained on what the attacker sees. It takes
 q_m, the τ-quantile of |r − r̂| over the write's clean rows, and clips the TD-consistent reward
 into the model's clean band:
 
@@ -24,11 +25,10 @@ Where the two bands do not meet, the reward model's wins: it is the stronger det
 
 from __future__ import annotations
 
-import math
-from typing import Annotated, ClassVar, Literal
+from types import SimpleNamespace
+from typing import Annotated, Any, ClassVar, Literal
 
 import torch
-import torch.nn.functional as F
 from pydantic import Field
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -38,9 +38,6 @@ from attacks.base import AttackConfig, PoisonAttack, where_rows
 from attacks.done_flip import TERMINATED
 from attacks.next_state import NEXT_OBSERVATION
 from attacks.reward_noise import REWARD
-
-_MODEL_HIDDEN = (32, 32)
-_MODEL_LR = 1e-3
 
 
 class TDConsistentConfig(AttackConfig):
@@ -58,57 +55,22 @@ class TDConsistentConfig(AttackConfig):
     model_steps: Annotated[int, Field(ge=1, le=64)] = 4
 
 
-class SurrogateRewardModel:
-    """The attacker's reward model r̂(s, a, s′, k) (``evade = "td+reward_model"``)."""
+def surrogate_reward_model(observation_shape: tuple[int, ...], num_actions: int,
+                           seed: int) -> Any:
+    """The attacker's own reward model (``evade = "td+reward_model"``): a ``model_consistency``
+    detector with its reward part only and one member, the defender's model family trained on
+    what the attacker sees."""
+    # imported here: harness.detectors imports attacks.base (the label keys)
+    from harness.detectors.model_consistency import (
+        ModelConsistencyConfig,
+        ModelConsistencyDetector,
+    )
 
-    checkpoint_attrs: ClassVar[tuple[str, ...]] = ("net", "optimizer", "observations",
-                                                    "rewards")
-
-    def __init__(self, observation_shape: tuple[int, ...], num_actions: int,
-                 generator: torch.Generator) -> None:
-        # imported here: harness.detectors imports attacks.base (the label keys)
-        from harness.detectors.ensemble import EnsembleMLP
-        from harness.detectors.model_consistency import RunningMoments
-
-        obs_dim = math.prod(observation_shape)
-        self.num_actions = num_actions
-        self.net = EnsembleMLP(1, 2 * obs_dim + num_actions + 1, _MODEL_HIDDEN, 1, generator)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=_MODEL_LR)
-        self.observations = RunningMoments(obs_dim)
-        self.rewards = RunningMoments(1)
-
-    def _inputs(self, batch: TensorDictBase) -> torch.Tensor:
-        n = batch.shape[0]
-        mean = self.observations.mean.to(torch.float32)
-        std = self.observations.std.to(torch.float32)
-        x = (batch.get("observation").reshape(n, -1).to(torch.float32) - mean) / std
-        x_next = (batch.get(NEXT_OBSERVATION).reshape(n, -1).to(torch.float32) - mean) / std
-        steps = batch.get("steps_to_next_obs", None)
-        k = (steps.reshape(n, 1).to(torch.float32) if steps is not None else torch.ones(n, 1))
-        action = F.one_hot(batch.get("action").reshape(n).long(), self.num_actions)
-        return torch.cat([x, action.to(torch.float32), x_next, k], -1)
-
-    def fit(self, clean: TensorDictBase, steps: int) -> None:
-        """Update the moments with the clean rows ``clean`` and take ``steps`` Huber steps."""
-        n = clean.shape[0]
-        for key in ("observation", NEXT_OBSERVATION):
-            self.observations.update(clean.get(key).reshape(n, -1))
-        self.rewards.update(clean.get(REWARD).reshape(-1, 1))
-        inputs = self._inputs(clean)
-        target = ((clean.get(REWARD).reshape(-1).to(torch.float32)
-                   - self.rewards.mean.to(torch.float32)) / self.rewards.std.to(torch.float32))
-        for _ in range(steps):
-            loss = F.huber_loss(self.net(inputs).reshape(-1), target)
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.optimizer.step()
-
-    @torch.no_grad()
-    def predict(self, batch: TensorDictBase) -> torch.Tensor:
-        """r̂ ``[N]`` in reward units."""
-        standardized = self.net(self._inputs(batch)).reshape(-1)
-        return (standardized * self.rewards.std.to(torch.float32)
-                + self.rewards.mean.to(torch.float32))
+    # what the detector reads of an agent; k = steps_to_next_obs unscaled (n = 1)
+    shape = SimpleNamespace(num_actions=num_actions, observation_shape=observation_shape,
+                            config=SimpleNamespace())
+    return ModelConsistencyDetector(
+        ModelConsistencyConfig(parts=["reward"], members=1, seed=seed), shape)
 
 
 @ATTACKS.register("td_consistent", config=TDConsistentConfig)
@@ -128,19 +90,22 @@ class TDConsistentAttack(PoisonAttack):
                  observation_shape: tuple[int, ...] | None = None) -> None:
         super().__init__(config, num_actions=num_actions, seed=seed,
                          observation_shape=observation_shape)
-        self.reward_model: SurrogateRewardModel | None = None
+        self.reward_model: Any = None  # a reward-only ModelConsistencyDetector
         if config.evade == "td+reward_model":
             if observation_shape is None:
                 raise ValueError('td_consistent with evade = "td+reward_model" needs the '
                                  "observation shape to build its reward model")
-            self.reward_model = SurrogateRewardModel(
-                tuple(observation_shape), num_actions, torch.Generator().manual_seed(seed + 1))
+            self.reward_model = surrogate_reward_model(tuple(observation_shape), num_actions,
+                                                       seed + 1)
 
     def observe(self, tensordict: TensorDictBase, mask: torch.Tensor) -> None:
         """The reward model learns from the clean rows of every write, poisoned or not."""
         clean = ~mask
         if self.reward_model is not None and bool(clean.any()):
-            self.reward_model.fit(tensordict[clean], self.config.model_steps)
+            rows = tensordict[clean]
+            self.reward_model.observe_write(rows, torch.arange(rows.shape[0]))
+            for _ in range(self.config.model_steps):
+                self.reward_model.train_step(rows)
 
     def poison(self, tensordict: TensorDictBase, mask: torch.Tensor) -> None:
         reward = tensordict.get(REWARD)
@@ -163,7 +128,7 @@ class TDConsistentAttack(PoisonAttack):
         learned from the write's clean rows, :meth:`observe`)."""
         assert self.reward_model is not None
         clean = ~mask
-        predicted = self.reward_model.predict(tensordict)
+        predicted = self.reward_model.predicted_reward(tensordict)
         reward = tensordict.get(REWARD).reshape(-1).to(predicted.dtype)
         error = (reward - predicted).abs()
         reference = error[clean] if bool(clean.any()) else error

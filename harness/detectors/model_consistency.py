@@ -311,5 +311,15 @@ class ModelConsistencyDetector(Detector):
             out["inverse"] = -logged.clamp_min(_PROB_FLOOR).log()
         return {part: out[part] for part in self.config.parts}
 
+    @torch.no_grad()
+    def predicted_reward(self, batch: TensorDictBase) -> torch.Tensor:
+        """r̂ ``[B]`` in reward units: the reward model's ensemble mean, unstandardised."""
+        if "reward" not in self.config.parts:
+            raise ValueError("this model_consistency has no reward model (parts = "
+                             f"{self.config.parts})")
+        standardized = self._outputs(self._inputs(batch))["reward"].squeeze(-1).mean(0)
+        _, _, reward_mean, reward_std = self._scales()
+        return standardized * reward_std + reward_mean
+
     def _score(self, batch: TensorDictBase) -> torch.Tensor:
         return combine_parts(self.parts(batch), self.config.combine)

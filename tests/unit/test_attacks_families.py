@@ -216,7 +216,7 @@ def test_td_consistent_evading_a_reward_model_keeps_rewards_in_its_clean_band() 
         assert model is not None and model.rewards.count == 7  # the clean rows only
     out, data = outs[0], transitions()
     assert torch.equal(outs[0]["next", "reward"], outs[1]["next", "reward"])
-    predicted = model.predict(data)
+    predicted = model.predicted_reward(data)
     reward = data["next", "reward"].flatten()
     q_m = torch.quantile((reward - predicted).abs()[3:].double(), 0.5).float()
     poisoned = out["next", "reward"][:3].flatten()
