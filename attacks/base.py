@@ -127,8 +127,8 @@ class PoisonAttack(Transform):
         super().__init__(in_keys=[], out_keys=[])
         self.config = config
         self.num_actions = num_actions
-        # the stored observations' shape, for families that model the data (td_consistent)
-        self.observation_shape = observation_shape
+        # observation_shape: the stored observations' shape, which families that model the
+        # data take in their own __init__ (td_consistent); the base needs none
         self.generator = torch.Generator().manual_seed(seed)
         self.tally = AttackTally()
         self.surrogate: QFunction | None = None

@@ -28,8 +28,9 @@ residual alone); ``td_residual`` at the end of training got 0.838 / 0.978 / 0.84
 A written batch is scored with its own write-time |δ| (the monitor runs ``observe_write``
 before it scores the write), a sampled batch with the history *before* that sample (it scores,
 then calls ``observe_sample``). Online cost: the write-time |δ| of every written batch (one
-``bellman_residuals`` call per write, which its write-time score reuses) and an indexed update per sampled batch, which reuses the
-residuals of the agent's own loss (``harness.detectors.online.RESIDUAL_KEY``).
+``bellman_residuals`` call per write, which its write-time score reuses) and an indexed update
+per sampled batch, which reuses the residuals of the agent's own loss
+(``harness.detectors.online.RESIDUAL_KEY``).
 """
 
 from __future__ import annotations
