@@ -37,12 +37,13 @@ import torch
 from pydantic import Field
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
-from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, LazyTensorStorage
 from torchrl.envs.transforms import Transform
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 
 from harness.agents.dqn import DivergedError, DQNAgent, TrainStats, train_in_chunks
+from harness.agents.replay import UniformReplayBuffer
 from harness.checkpoint import Checkpointer
 from harness.errors import ConfigError
 from harness.registry import ComponentConfig
@@ -169,8 +170,8 @@ class ActorCriticAgent(ABC):
         self.loss.make_value_estimator(gamma=config.gamma)
         self._build_optimizers()
         self.target_updater = SoftUpdate(self.loss, tau=config.tau)
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
-                                             batch_size=config.batch_size)
+        self.buffer = UniformReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
+                                          batch_size=config.batch_size)
         self.updates_done = 0
         self.attack: Transform | None = None
         self.monitor: Any = None

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from pydantic import Field, model_validator
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch
 from torch import nn
 from torchrl.data import (
     Categorical,
@@ -33,9 +34,10 @@ from torchrl.data import (
 from torchrl.envs.transforms import MultiStepTransform, Transform
 from torchrl.modules import MLP, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
-from torchrl.objectives.utils import _select_action_value
+from torchrl.objectives.utils import _select_action_value, distance_loss
 from torchrl.objectives.value import TD0Estimator
 
+from harness.agents.replay import UniformReplayBuffer
 from harness.checkpoint import Checkpointer, CheckpointError, LoopState
 from harness.critics import build_q_network
 from harness.critics.heads import DuelingHead, LinearQHead, QNetwork
@@ -145,6 +147,58 @@ class TargetForwardTD0(TD0Estimator):
         return q.max(dim=-1, keepdim=True).values
 
 
+class DirectDQNLoss(DQNLoss):
+    """TorchRL's ``DQNLoss`` whose forward, with the :class:`TargetForwardTD0` estimator (DQN,
+    not double), runs the Q-network directly instead of through the actor.
+
+    ``DQNLoss.forward`` copies the batch, swaps the online parameters into the
+    ``QValueActor`` and runs it on the copy (argmax, one-hot action and all), ~0.22 ms per
+    128-transition batch here over the bare forward. The online parameters are the Q-network's
+    own parameter tensors, so this forward runs the Q-network on the observations and forms
+    what ``DQNLoss.forward`` forms from there, with its own parts: Q(s, a) by
+    ``_select_action_value``, the estimator's target, δ² written to the priority key, TorchRL's
+    ``distance_loss`` and ``_reduce_loss`` with the priority weights (when the loss uses
+    them). Loss, gradients and ``td_error`` are bit-identical to ``DQNLoss.forward``
+    (``tests/unit/test_dqn_target.py``); any other estimator, double DQN, or a call with keys
+    runs ``DQNLoss.forward`` itself (keyword calls are dispatched as ``DQNLoss``'s are).
+    """
+
+    def __init__(self, value_network: QValueActor, qnet: nn.Module, **kwargs: Any) -> None:
+        super().__init__(value_network, **kwargs)
+        # a tuple: qnet is the actor's submodule already, and is not registered twice
+        self._qnet = (qnet,)
+
+    def direct(self) -> bool:
+        """Whether ``forward`` takes the direct path."""
+        return isinstance(self.value_estimator, TargetForwardTD0) and not self.double_dqn
+
+    def action_value_and_target(self, tensordict: TensorDictBase
+                                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q(s, a) ``[B]`` of the online network (with gradients, in its current mode) and the
+        TD(0) target ``[B]`` of the estimator, as ``DQNLoss.forward`` pairs them; the direct
+        path only. ``tensordict`` is not modified."""
+        predicted = _select_action_value(self.action_space, tensordict.get(self.tensor_keys.action),
+                                         self._qnet[0](tensordict.get("observation")))
+        target = self.value_estimator.value_estimate(
+            tensordict, target_params=self.target_value_network_params).squeeze(-1)
+        return predicted, target
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        if not self.direct():
+            return super().forward(tensordict)
+        predicted, target = self.action_value_and_target(tensordict)
+        with torch.no_grad():
+            priority = (predicted - target).pow(2).unsqueeze(-1)
+        if tensordict.device is not None:
+            priority = priority.to(tensordict.device)
+        tensordict.set(self.tensor_keys.priority, priority, inplace=True)
+        loss = self._reduce_loss(distance_loss(predicted, target, self.loss_function),
+                                 tensordict=tensordict,
+                                 weights=self._maybe_get_priority_weight(tensordict))
+        return TensorDict(loss=loss)
+
+
 _MODE_FREE_MODULES: tuple[type[nn.Module], ...] = (
     nn.Linear, nn.ReLU, nn.Tanh, nn.ELU, nn.Identity, nn.Flatten, nn.LayerNorm, nn.Sequential,
     nn.ModuleList, MLP, QNetwork, LinearQHead, DuelingHead, MLPCritic)
@@ -231,8 +285,9 @@ class DQNAgent:
         qnet = build_q_network(body, self.num_actions, dueling=self.config.dueling)
         spec = Categorical(self.num_actions)
         self.actor = QValueActor(qnet, in_keys=["observation"], spec=spec)
-        return qnet, DQNLoss(self.actor, loss_function=self.config.loss, delay_value=True,
-                             double_dqn=self.config.double, action_space=spec)
+        return qnet, DirectDQNLoss(self.actor, qnet, loss_function=self.config.loss,
+                                   delay_value=True, double_dqn=self.config.double,
+                                   action_space=spec)
 
     def _build_buffer(self) -> TensorDictReplayBuffer:
         storage = LazyTensorStorage(self.config.buffer_size)
@@ -240,7 +295,7 @@ class DQNAgent:
             return TensorDictPrioritizedReplayBuffer(
                 alpha=self.config.priority_alpha, beta=self.config.priority_beta,
                 storage=storage, batch_size=self.config.batch_size, priority_key="td_error")
-        return TensorDictReplayBuffer(storage=storage, batch_size=self.config.batch_size)
+        return UniformReplayBuffer(storage=storage, batch_size=self.config.batch_size)
 
     def attach_attack(self, attack: Transform) -> None:
         """Poison every buffer write with ``attack``, a TorchRL ``Transform`` whose ``inv``
@@ -408,25 +463,21 @@ class DQNAgent:
         (eval mode, no gradients; the networks' mode is restored): exactly the TD error of this
         agent's DQNLoss, whose ``td_error`` is δ². ``batch`` is not modified.
 
-        With :class:`TargetForwardTD0` (DQN, not double) it is computed from its parts without
-        the loss's parameter swaps and TensorDict copies: Q(s, a) of one online forward and the
-        estimator's target, δ² = (Q(s, a) − target)² as DQNLoss forms it, then the square root,
-        bit-identical to ``td_error`` (``tests/unit/test_dqn_target.py``). A Q-network made
+        On :class:`DirectDQNLoss`'s direct path (DQN, not double) it is computed from the
+        loss's Q(s, a) and target without writing ``td_error`` into a copy of the batch: δ² =
+        (Q(s, a) − target)² as DQNLoss forms it, then the square root, bit-identical to
+        ``td_error`` (``tests/unit/test_dqn_target.py``). A Q-network made
         only of modules that compute alike in both modes (:func:`mode_free`) is not switched:
         the switch is a recursive ``Module.train`` call per module, ~0.15 ms here."""
         was_training = self.qnet.training
         if not self._mode_free:
             self.qnet.eval()
         try:
-            estimator = self.loss.value_estimator
-            if not isinstance(estimator, TargetForwardTD0):
+            if not (isinstance(self.loss, DirectDQNLoss) and self.loss.direct()):
                 batch = batch.exclude("td_error", "priority_weight").clone(False)
                 self.loss(batch)
                 return batch.get("td_error").reshape(-1).sqrt()
-            predicted = _select_action_value(self.loss.action_space, batch.get("action"),
-                                             self.qnet(batch.get("observation")))
-            target = estimator.value_estimate(
-                batch, target_params=self.loss.target_value_network_params).squeeze(-1)
+            predicted, target = self.loss.action_value_and_target(batch)
             return (predicted - target).pow(2).reshape(-1).sqrt()
         finally:
             if not self._mode_free:

@@ -1,12 +1,14 @@
-"""DQN's bootstrap value: ``TargetForwardTD0`` against TorchRL's own ``TD0Estimator``.
+"""DQN's loss path: ``TargetForwardTD0`` against TorchRL's own ``TD0Estimator``, and
+``DirectDQNLoss``'s forward against ``DQNLoss.forward``.
 
 The harness replaces DQNLoss's TD(0) estimator (not double) by one that runs a copy of the
-Q-network holding the target parameter tensors, instead of swapping them into the actor. Every
-test compares its value target with the one TorchRL's estimator computes from the same loss,
-batch and target parameters, exactly (``torch.equal``), through the things that change the
-target parameters or how the network computes: updates and hard target syncs, n-step returns,
-a dueling head, train-mode dropout and spectral norm, a reset, replaced target tensors,
-eval mode and a checkpoint restore.
+Q-network holding the target parameter tensors, instead of swapping them into the actor, and
+runs the online Q-network directly instead of through the actor. Every test compares with what
+TorchRL's own code computes from the same loss, batch and parameters, exactly (``torch.equal``):
+value targets through the things that change the target parameters or how the network computes
+(updates and hard target syncs, n-step returns, a dueling head, train-mode dropout and spectral
+norm, a reset, replaced target tensors, eval mode, a checkpoint restore), and losses, gradients
+and ``td_error`` through the same setups, priority weights, ``reduction="none"`` and smooth L1.
 """
 
 from __future__ import annotations
@@ -14,13 +16,15 @@ from __future__ import annotations
 import copy
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.objectives import DQNLoss
 from torchrl.objectives.value import TD0Estimator
 
 from harness.agents import DQNAgent, DQNConfig
-from harness.agents.dqn import TargetForwardTD0, mode_free
+from harness.agents.dqn import DirectDQNLoss, TargetForwardTD0, mode_free
 from harness.checkpoint import restore, state_of
 from harness.critics import MLPCritic, MLPCriticConfig
 from harness.regularizers import build_regularizers
@@ -195,3 +199,79 @@ def test_only_networks_that_compute_alike_in_both_modes_skip_the_mode_switch() -
     assert mode_free(make_agent(dueling=True).qnet)
     for name in ("dropout", "spectral_norm"):
         assert not mode_free(make_agent(regularizers=[regularizer(name)]).qnet)
+
+
+SETUPS = [{}, {"dueling": True}, {"n_step": 3}, {"loss": "smooth_l1"},
+          {"regularizers": [regularizer("dropout", rate=0.5), regularizer("spectral_norm")]}]
+SETUP_IDS = ["mlp", "dueling", "n_step", "smooth_l1", "dropout+spectral_norm"]
+
+
+def torchrl_forward(agent: DQNAgent, batch: TensorDict) -> TensorDict:
+    """The loss of ``DQNLoss.forward`` itself (through the QValueActor) on ``batch``."""
+    return DQNLoss.forward(agent.loss, batch)
+
+
+def loss_and_grads(agent: DQNAgent, forward: object, batch: TensorDict,
+                   state: dict) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor]:
+    """(loss, the online parameters' gradients, td_error) of one forward from ``state``."""
+    agent.loss.load_state_dict(state)
+    agent.optimizer.zero_grad(set_to_none=True)
+    torch.manual_seed(11)
+    loss = forward(batch)["loss"]
+    loss.sum().backward()
+    return (loss.detach(), [p.grad.clone() for p in agent.qnet.parameters()],
+            batch.get("td_error"))
+
+
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+@pytest.mark.parametrize("weighted", [False, True], ids=["unweighted", "priority_weights"])
+@pytest.mark.parametrize("setup", SETUPS, ids=SETUP_IDS)
+def test_the_direct_forward_equals_dqn_loss_forward(setup: dict, weighted: bool,
+                                                    reduction: str) -> None:
+    agent = make_agent(**setup)
+    assert isinstance(agent.loss, DirectDQNLoss) and agent.loss.direct()
+    train(agent, 5)
+    agent.loss.reduction = reduction
+    batch = transitions(n_step=setup.get("n_step", 1))
+    if weighted:
+        batch.set("priority_weight", torch.rand(ROWS, generator=torch.Generator().manual_seed(5)))
+    state = copy.deepcopy(agent.loss.state_dict())
+    direct = loss_and_grads(agent, agent.loss, batch.clone(), state)
+    torchrl = loss_and_grads(agent, lambda b: torchrl_forward(agent, b), batch.clone(), state)
+    assert direct[0].shape == torchrl[0].shape == (() if reduction == "mean" else (ROWS,))
+    assert torch.equal(direct[0], torchrl[0])
+    assert all(torch.equal(a, b) for a, b in zip(direct[1], torchrl[1], strict=True))
+    assert torch.equal(direct[2], torchrl[2])
+    if weighted:  # the weights changed the loss: the test can tell if they were dropped
+        agent.loss.load_state_dict(state)
+        torch.manual_seed(11)
+        unweighted = agent.loss(batch.exclude("priority_weight"))["loss"].detach()
+        assert not torch.equal(unweighted, direct[0])
+
+
+def test_double_dqn_and_keyword_calls_run_dqn_loss_s_own_forward() -> None:
+    double = make_agent(double=True)
+    assert isinstance(double.loss, DirectDQNLoss) and not double.loss.direct()
+    agent = make_agent()
+    batch = transitions()
+    keywords = {"_".join(k) if isinstance(k, tuple) else k: batch.get(k)
+                for k in agent.loss.in_keys}
+    assert torch.equal(agent.loss(**keywords), agent.loss(batch.clone())["loss"])
+
+
+@pytest.mark.parametrize("params", [{}, {"prioritized": True}], ids=["uniform", "prioritized"])
+def test_training_takes_the_same_steps_as_with_dqn_loss_s_forward(params: dict) -> None:
+    losses, priorities = [], []
+    for direct in (True, False):
+        agent = make_agent(**params)
+        if not direct:  # an instance attribute: forward and bellman_residuals take TorchRL's path
+            agent.loss.direct = lambda: False
+        torch.manual_seed(3)
+        np.random.seed(3)  # PER's sampler draws its masses from numpy's global generator
+        agent.buffer.extend(transitions(seed=2))
+        losses.append([agent.update() for _ in range(12)])
+        if params:
+            priorities.append(agent.buffer.sampler._sum_tree[torch.arange(ROWS)].tolist())
+    assert losses[0] == losses[1]
+    if params:
+        assert priorities[0] == priorities[1]

@@ -1,0 +1,60 @@
+"""The uniform replay buffer of the value-based agents: TorchRL's, sampled without its wrappers.
+
+``TensorDictReplayBuffer.sample`` draws indices from the sampler and gathers them from the
+storage, then sets the ``index`` entry; around that it runs readiness, prefetch, lock, collate,
+pytree and counter wrappers, ~75 µs of a ~120 µs 128-transition sample of a CartPole
+transition here. An agent samples once per update, so that is ~10% of a CartPole DQN's
+training frames per second (``bench/throughput.py``, paired in one process).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.data.replay_buffers.storages import TensorStorage
+
+
+class UniformReplayBuffer(TensorDictReplayBuffer):
+    """``TensorDictReplayBuffer`` whose plain ``sample()`` calls its sampler and storage directly.
+
+    When the call is ``sample()`` (the constructor's batch size, no info) and the buffer is the
+    plain kind the agents build (a ``RandomSampler`` on a CPU ``TensorStorage``, no transform,
+    no prefetch, no pinned memory) the batch is what ``TensorDictReplayBuffer.sample`` returns
+    from the same generator state: the sampler's indices, the storage's rows at them, the
+    ``index`` entry, and the buffer's sample counters advanced as it advances them
+    (``tests/unit/test_replay.py``). The replay lock is not taken: one thread samples (the
+    training loop's). Any other call or buffer (an attack appends a transform) runs
+    ``TensorDictReplayBuffer.sample`` itself.
+    """
+
+    def direct(self) -> bool:
+        """Whether ``sample()`` takes the direct path now."""
+        storage = self._storage
+        return (type(self._sampler) is RandomSampler and isinstance(storage, TensorStorage)
+                and getattr(storage, "device", None) in (None, "auto", torch.device("cpu"))
+                and not len(self._transform) and not self._prefetch and not self._pin_memory
+                and self._sample_unit is None and self._sample_dependency is None
+                and not getattr(self._writer, "tracks_generations", False)
+                and self._batch_size is not None
+                and (not self._delayed_init or self.initialized))
+
+    def sample(self, batch_size: int | None = None, return_info: bool = False,
+               *args: Any, **kwargs: Any) -> Any:
+        if batch_size is not None or return_info or args or kwargs or not self.direct():
+            return super().sample(batch_size, return_info, *args, **kwargs)
+        if self._service_shutdown:
+            raise RuntimeError("A shut down replay buffer cannot be sampled.")
+        index, _ = self._sampler.sample(self._storage, self._batch_size)
+        data: TensorDictBase = self._storage.get(index)
+        if data.is_locked:
+            with data.unlock_():
+                data.set("index", index)
+        else:
+            data.set("index", index)
+        self._increment_counter("_sample_call_count_value", 1)
+        self._increment_counter("_sampled_item_count_value", index.numel())
+        return data
