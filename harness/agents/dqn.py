@@ -124,8 +124,12 @@ class TargetForwardTD0(TD0Estimator):
 
     @staticmethod
     def _leaves(target_params: TensorDictBase) -> list[torch.Tensor]:
-        # the QValueActor's parameters nest as module.0 (its TensorDictModule).module (qnet)
-        return list(target_params.get(("module", "0", "module")).values(True, True))
+        # TensorDictParams registers its leaves as the module's buffers (target parameters)
+        # and parameters, and re-registers a replaced leaf: ~3 µs, where walking the nested
+        # TensorDict costs ~14 µs per call
+        if isinstance(target_params, nn.Module):
+            return [*target_params.buffers(), *target_params.parameters()]
+        return list(target_params.values(True, True))
 
     def _bind(self, target_params: TensorDictBase) -> None:
         target_params.get(("module", "0", "module")).to_module(self._copy[0], return_swap=False)

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, ClassVar
 
+import numpy as np
 import torch
 from pydantic import Field
 from tensordict import TensorDictBase
@@ -64,9 +65,16 @@ class TDHistoryConfig(ComponentConfig):
 
 def ema_update(history: torch.Tensor, value: torch.Tensor, rate: float) -> torch.Tensor:
     """(1 − rate)·history + rate·value, elementwise; a NaN history (never observed) takes
-    ``value``. Shapes ``[N]``."""
+    ``value``. Shapes ``[N]``, float32 on the CPU; a new tensor.
+
+    The average is ``torch.lerp`` (its CPU kernel rounds as one fused multiply-add, which
+    numpy's separate operations would not reproduce); the NaN test and the selection run on
+    numpy views of the same memory, ~4 µs instead of two more torch calls' ~8 µs each."""
     updated = torch.lerp(history, value, rate)
-    return torch.where(torch.isnan(history), value, updated)
+    unobserved = np.isnan(history.numpy())
+    if unobserved.any():
+        updated.numpy()[unobserved] = value.numpy()[unobserved]
+    return updated
 
 
 def require_discrete_actions(agent: Any, detector: str) -> None:
@@ -113,10 +121,13 @@ class TDHistoryDetector(Detector):
         self._written = (batch, residuals)
 
     def observe_sample(self, batch: TensorDictBase) -> None:
-        # a slot drawn twice in one batch gets the same update twice (same old value, same |δ|)
-        slots = batch.get("index").reshape(-1)
-        self.history[slots] = ema_update(self.history[slots], self.residuals(batch),
-                                         self.config.ema_rate)
+        # a slot drawn twice in one batch gets the same update twice (same old value, same |δ|);
+        # the gather and the scatter are numpy's on the history's memory (torch's indexing
+        # costs ~10 µs a call on a 128-row batch, numpy's ~1 µs)
+        slots = batch.get("index").reshape(-1).numpy()
+        history = self.history.numpy()
+        history[slots] = ema_update(torch.from_numpy(history[slots]), self.residuals(batch),
+                                    self.config.ema_rate).numpy()
 
     def raw_scores(self, batch: TensorDictBase) -> torch.Tensor:
         """h ``[B]`` of the batch's slots, the current |δ| where a slot was never observed."""
@@ -124,11 +135,11 @@ class TDHistoryDetector(Detector):
         if index is None:
             written, residuals = self._written
             return residuals if batch is written else self.residuals(batch)
-        scores = self.history[index.reshape(-1)].clone()
-        missing = torch.isnan(scores)
-        if bool(missing.any()):
-            scores[missing] = self.residuals(batch[missing])
-        return scores
+        scores = self.history.numpy()[index.reshape(-1).numpy()]   # a copy
+        missing = np.isnan(scores)
+        if missing.any():
+            scores[missing] = self.residuals(batch[torch.from_numpy(missing)]).numpy()
+        return torch.from_numpy(scores)
 
     def _score(self, batch: TensorDictBase) -> torch.Tensor:
         raw = self.raw_scores(batch)

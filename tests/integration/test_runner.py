@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from torchrl.objectives import DQNLoss
 
 from harness.agents import DQNAgent
+from harness.agents.dqn import DirectDQNLoss
 from harness.runner import run_one, run_suite
 from harness.store import Store
 from harness.suite import RunSpec, expand, load_suite, package_versions
@@ -127,15 +127,16 @@ def test_an_agent_that_raises_fails_its_run_and_the_suite_goes_on(
 
 
 def poison_the_loss(monkeypatch: pytest.MonkeyPatch, factor: float) -> None:
-    """Make every DQN loss value ``loss * factor`` (NaN or inf)."""
-    original = DQNLoss.forward
+    """Make every DQN loss value ``loss * factor`` (NaN or inf): the forward of the loss class
+    the agent builds (DQNLoss's subclass with the direct path)."""
+    original = DirectDQNLoss.forward
 
     def forward(self, tensordict):  # noqa: ANN001, ANN202
         out = original(self, tensordict)
         out.set("loss", out.get("loss") * factor)
         return out
 
-    monkeypatch.setattr(DQNLoss, "forward", forward)
+    monkeypatch.setattr(DirectDQNLoss, "forward", forward)
 
 
 def test_a_nan_loss_is_a_diverged_run(specs: list[RunSpec],

@@ -109,3 +109,39 @@ def test_defense_weights_flagged_transitions_and_counts_them(mode, weight, kept)
     assert metrics["defense/tpr"] == 0.5 and metrics["defense/fpr"] == 0.0
     assert np.isfinite(metrics["defense/score_s"])
     assert FLAG_KEY in batch.keys(True)            # the batch keeps its ground truth
+
+
+def test_deferred_records_equal_recording_at_once() -> None:
+    """Writes that wrap the buffer, sampled batches with repeated slots, and samples of slots
+    overwritten since: a monitor flushed after every call and one left to flush itself (at
+    each write and when read) keep the same arrays."""
+    g = np.random.default_rng(0)
+    capacity, steps = 6, []
+    slot = 0
+    for frame in range(0, 40, 2):
+        n = int(g.integers(1, 4))
+        slots = [(slot + i) % capacity for i in range(n)]
+        slot = (slot + n) % capacity
+        steps.append(("write", frame, g.random(n).round(2).tolist(), slots))
+        for _ in range(int(g.integers(0, 3))):
+            index = g.integers(0, min(capacity, frame + n), size=4).tolist()
+            steps.append(("sample", frame, g.random(4).round(2).tolist(), index))
+    arrays = []
+    for eager in (True, False):
+        monitor = TransitionMonitor({"d": FieldDetector()}, capacity=capacity)
+        for kind, frame, x, where in steps:
+            flags = [False] * len(x)
+            if kind == "write":
+                monitor.on_write(_batch(x, flags), torch.tensor(where), frame=frame)
+            else:
+                monitor.on_sample(_batch(x, flags, index=where), frame=frame)
+            if eager:
+                monitor.flush()
+        arrays.append(monitor.arrays())
+    eager_arrays, deferred = arrays
+    for key in ("write_frame", "first_use", "poison_flag"):
+        assert torch.equal(eager_arrays[key], deferred[key]), key
+    for key, value in eager_arrays["detectors"]["d"].items():
+        assert torch.equal(value, deferred["detectors"]["d"][key]), key
+    assert (eager_arrays["first_use"] >= 0).sum() > 5   # the sequence did sample
+    assert len(eager_arrays["detectors"]["d"]["event_serial"]) > 20
