@@ -11,7 +11,8 @@ Each repeat runs, in this order (so that machine noise is spread over all three)
 (c) ``reference-fused``: the same loop with ``Adam(fused=True)``, as the harness builds it.
 
 The table shows medians over repeats and the ratios harness / reference; a ratio below 1 means
-the harness is slower. Usage (from the repository root; ``make bench`` runs the first)::
+the harness is slower. The paired lines give each repeat's own ratio (median, range), which the
+machine's drift between repeats does not move. Usage (from the repository root; ``make bench`` runs the first)::
 
     .venv/bin/python bench/throughput.py
     .venv/bin/python bench/throughput.py --frames 20000 --repeats 5 --json results/bench.json
@@ -129,6 +130,14 @@ def summarize(samples: list[Sample]) -> dict[str, dict[str, float]]:
     return out
 
 
+def paired_ratios(samples: list[Sample]) -> dict[str, list[float]]:
+    """Per repeat, the harness's frames/s over each reference's in the same repeat (the three
+    loops of a repeat run back to back, so the machine's drift between repeats cancels)."""
+    harness = {s.repeat: s.frames_per_s for s in samples if s.loop == "harness"}
+    return {loop: [harness[s.repeat] / s.frames_per_s for s in samples if s.loop == loop]
+            for loop in LOOPS[1:]}
+
+
 def render_table(summary: dict[str, dict[str, float]], ratios: dict[str, float],
                  environment: dict[str, object], frames: int, repeats: int) -> str:
     """The report printed at the end, as a markdown table plus the ratios."""
@@ -184,6 +193,7 @@ def main() -> None:
         "harness / reference(fused Adam)": harness_fps / summary["reference-fused"][
             "frames_per_s"],
     }
+    paired = paired_ratios(samples)
     environment = {
         "python": platform.python_version(),
         "torch": torch.__version__,
@@ -194,11 +204,16 @@ def main() -> None:
         "versions": package_versions(),
     }
     print(render_table(summary, ratios, environment, args.frames, args.repeats))
+    for name, values in paired.items():
+        print(f"paired, harness / {name} of the same repeat: median "
+              f"{statistics.median(values):.2f} ({min(values):.2f}–{max(values):.2f}), "
+              f"{sum(v >= 1.0 for v in values)} of {len(values)} repeats ≥ 1")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({
             "command": " ".join(sys.argv), "frames": args.frames, "repeats": args.repeats,
             "environment": environment, "summary": summary, "ratios": ratios,
+            "paired_ratios": paired,
             "samples": [asdict(s) for s in samples],
         }, indent=2))
 
