@@ -163,18 +163,23 @@ class DirectDQNLoss(DQNLoss):
     ``_select_action_value``, the estimator's target, δ² written to the priority key, TorchRL's
     ``distance_loss`` and ``_reduce_loss`` with the priority weights (when the loss uses
     them). Loss, gradients and ``td_error`` are bit-identical to ``DQNLoss.forward``
-    (``tests/unit/test_dqn_target.py``); any other estimator, double DQN, or a call with keys
-    runs ``DQNLoss.forward`` itself (keyword calls are dispatched as ``DQNLoss``'s are).
+    (``tests/unit/test_dqn_target.py``); any other estimator, double DQN, or an actor that reads
+    more than one key runs ``DQNLoss.forward`` itself (keyword calls are dispatched as
+    ``DQNLoss``'s are).
     """
 
     def __init__(self, value_network: QValueActor, qnet: nn.Module, **kwargs: Any) -> None:
         super().__init__(value_network, **kwargs)
         # a tuple: qnet is the actor's submodule already, and is not registered twice
         self._qnet = (qnet,)
+        # the one key the actor feeds qnet (the agent's: "observation"); None: not direct
+        keys = list(value_network.in_keys)
+        self._observation_key = keys[0] if len(keys) == 1 else None
 
     def direct(self) -> bool:
         """Whether ``forward`` takes the direct path."""
-        return isinstance(self.value_estimator, TargetForwardTD0) and not self.double_dqn
+        return (isinstance(self.value_estimator, TargetForwardTD0) and not self.double_dqn
+                and self._observation_key is not None)
 
     def action_value_and_target(self, tensordict: TensorDictBase
                                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -182,7 +187,7 @@ class DirectDQNLoss(DQNLoss):
         TD(0) target ``[B]`` of the estimator, as ``DQNLoss.forward`` pairs them; the direct
         path only. ``tensordict`` is not modified."""
         predicted = _select_action_value(self.action_space, tensordict.get(self.tensor_keys.action),
-                                         self._qnet[0](tensordict.get("observation")))
+                                         self._qnet[0](tensordict.get(self._observation_key)))
         target = self.value_estimator.value_estimate(
             tensordict, target_params=self.target_value_network_params).squeeze(-1)
         return predicted, target
