@@ -67,10 +67,10 @@ def surrogate_reward_model(observation_shape: tuple[int, ...], num_actions: int,
     )
 
     # what the detector reads of an agent; k = steps_to_next_obs unscaled (n = 1)
-    shape = SimpleNamespace(num_actions=num_actions, observation_shape=observation_shape,
+    agent = SimpleNamespace(num_actions=num_actions, observation_shape=observation_shape,
                             config=SimpleNamespace())
     return ModelConsistencyDetector(
-        ModelConsistencyConfig(parts=["reward"], members=1, seed=seed), shape)
+        ModelConsistencyConfig(parts=["reward"], members=1, seed=seed), agent)
 
 
 @ATTACKS.register("td_consistent", config=TDConsistentConfig)

@@ -12,7 +12,8 @@ Each repeat runs, in this order (so that machine noise is spread over all three)
 
 The table shows medians over repeats and the ratios harness / reference; a ratio below 1 means
 the harness is slower. The paired lines give each repeat's own ratio (median, range), which the
-machine's drift between repeats does not move. Usage (from the repository root; ``make bench`` runs the first)::
+machine's drift between repeats does not move. Usage (from the repository root; ``make bench``
+runs the first)::
 
     .venv/bin/python bench/throughput.py
     .venv/bin/python bench/throughput.py --frames 20000 --repeats 5 --json results/bench.json

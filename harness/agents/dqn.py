@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from pydantic import Field, model_validator
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import dispatch
+from tensordict.nn import TensorDictParams, dispatch
 from torch import nn
 from torchrl.data import (
     Categorical,
@@ -103,7 +103,7 @@ class TargetForwardTD0(TD0Estimator):
     """
 
     def __init__(self, *, gamma: float, value_network: nn.Module, qnet: nn.Module,
-                 target_params: TensorDictBase) -> None:
+                 target_params: TensorDictParams) -> None:
         super().__init__(gamma=gamma, value_network=value_network)
         # a tuple, so that the copy is not a registered submodule (not in the loss's
         # state_dict: its tensors are the target parameters the loss saves already)
@@ -114,7 +114,7 @@ class TargetForwardTD0(TD0Estimator):
 
     @classmethod
     def replacing(cls, default: TD0Estimator, qnet: nn.Module,
-                  target_params: TensorDictBase) -> TargetForwardTD0:
+                  target_params: TensorDictParams) -> TargetForwardTD0:
         """The estimator for the loss whose default TD(0) estimator is ``default`` (its γ and
         tensor keys)."""
         estimator = cls(gamma=float(default.gamma), value_network=default.value_network,
@@ -123,15 +123,13 @@ class TargetForwardTD0(TD0Estimator):
         return estimator
 
     @staticmethod
-    def _leaves(target_params: TensorDictBase) -> list[torch.Tensor]:
-        # TensorDictParams registers its leaves as the module's buffers (target parameters)
-        # and parameters, and re-registers a replaced leaf: ~3 µs, where walking the nested
-        # TensorDict costs ~14 µs per call
-        if isinstance(target_params, nn.Module):
-            return [*target_params.buffers(), *target_params.parameters()]
-        return list(target_params.values(True, True))
+    def _leaves(target_params: TensorDictParams) -> list[torch.Tensor]:
+        # the loss's TensorDictParams registers its leaves as the module's buffers (target
+        # parameters) and parameters, and re-registers a replaced leaf: ~3 µs, where walking
+        # the nested TensorDict costs ~14 µs per call
+        return [*target_params.buffers(), *target_params.parameters()]
 
-    def _bind(self, target_params: TensorDictBase) -> None:
+    def _bind(self, target_params: TensorDictParams) -> None:
         target_params.get(("module", "0", "module")).to_module(self._copy[0], return_swap=False)
         self._bound[:] = self._leaves(target_params)
 

@@ -191,8 +191,9 @@ class TransitionMonitor:
         before, the pre-use maxima and the record events. Run right after each DQN update,
         the same numpy work costs about 4× as much as in one loop over a chunk's batches
         (README "Measured: costs"). The training loop flushes after each chunk's updates, so
-        nothing is pending when a checkpoint is saved; ``on_write`` and every reader of the traces flush
-        first, so the order of records, and every result, is that of recording at once.
+        nothing is pending when a checkpoint is saved; ``on_write`` and every reader of the
+        traces flush first, so the order of records, and every result, is that of recording at
+        once.
         """
         pending, self._pending = self._pending, []
         first_use = self._first_use.data

@@ -69,7 +69,7 @@ def ema_update(history: torch.Tensor, value: torch.Tensor, rate: float) -> torch
 
     The average is ``torch.lerp`` (its CPU kernel rounds as one fused multiply-add, which
     numpy's separate operations would not reproduce); the NaN test and the selection run on
-    numpy views of the same memory, ~4 µs instead of two more torch calls' ~8 µs each."""
+    numpy views of the same memory, cheaper than two more torch calls on a 128-row batch."""
     updated = torch.lerp(history, value, rate)
     unobserved = np.isnan(history.numpy())
     if unobserved.any():
@@ -122,8 +122,8 @@ class TDHistoryDetector(Detector):
 
     def observe_sample(self, batch: TensorDictBase) -> None:
         # a slot drawn twice in one batch gets the same update twice (same old value, same |δ|);
-        # the gather and the scatter are numpy's on the history's memory (torch's indexing
-        # costs ~10 µs a call on a 128-row batch, numpy's ~1 µs)
+        # the gather and the scatter are numpy's on the history's memory, cheaper than torch's
+        # indexing of a 128-row batch (README "Measured: costs")
         slots = batch.get("index").reshape(-1).numpy()
         history = self.history.numpy()
         history[slots] = ema_update(torch.from_numpy(history[slots]), self.residuals(batch),
