@@ -43,7 +43,7 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 
 from harness.agents.dqn import DivergedError, DQNAgent, TrainStats, train_in_chunks
-from harness.agents.replay import UniformReplayBuffer
+from harness.agents.replay import UniformReplayBuffer, stored_rows
 from harness.checkpoint import Checkpointer
 from harness.errors import ConfigError
 from harness.registry import ComponentConfig
@@ -320,9 +320,10 @@ class ActorCriticAgent(ABC):
 
     def write(self, transitions: TensorDict) -> None:
         """Add transitions ``[num_envs, T]`` to the buffer (and show them to the monitor)."""
-        slots = self.buffer.extend(transitions.reshape(-1))
+        flat = transitions.reshape(-1)
+        slots = self.buffer.extend(flat)
         if self.monitor is not None:
-            self.monitor.on_write(self.buffer.storage[slots], slots, self._frames_seen)
+            self.monitor.on_write(stored_rows(self.buffer, flat, slots), slots, self._frames_seen)
 
     def _sample(self) -> TensorDictBase:
         """A replay batch, shown to the monitor before the gradient step; the monitor's loss

@@ -37,7 +37,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, SoftUpdate
 from torchrl.objectives.utils import _select_action_value, distance_loss
 from torchrl.objectives.value import TD0Estimator
 
-from harness.agents.replay import UniformReplayBuffer
+from harness.agents.replay import UniformReplayBuffer, stored_rows
 from harness.checkpoint import Checkpointer, CheckpointError, LoopState
 from harness.critics import build_q_network
 from harness.critics.heads import DuelingHead, LinearQHead, QNetwork
@@ -372,9 +372,10 @@ class DQNAgent:
             transitions = self._multi_step.inv(transitions)
             if transitions is None or not transitions.numel():
                 return
-        slots = self.buffer.extend(transitions.reshape(-1))
+        flat = transitions.reshape(-1)
+        slots = self.buffer.extend(flat)
         if self.monitor is not None:
-            self.monitor.on_write(self.buffer.storage[slots], slots, self._frames_seen)
+            self.monitor.on_write(stored_rows(self.buffer, flat, slots), slots, self._frames_seen)
 
     def update(self) -> float:
         """One gradient step on a sampled batch; returns the loss value (regularizer terms in)."""
@@ -409,8 +410,9 @@ class DQNAgent:
         times the defense's), and the loss is TorchRL's weighted mean Σ w·ℓ / Σ w."""
         assert self.monitor is not None
         loss = self.loss(sample)["loss"]
-        residuals = sample.get("td_error").detach().reshape(-1).sqrt()
-        weights = self.monitor.on_sample(sample, self._frames_seen, residuals)
+        # the loss's td_error is δ²: the monitor takes the roots when a detector reads |δ|
+        weights = self.monitor.on_sample(sample, self._frames_seen, sample.get("td_error"),
+                                         squared=True)
         if not self._reduces_loss:
             return loss  # DQNLoss's plain mean: no defense, no priority weights
         per_transition = loss.reshape(-1)

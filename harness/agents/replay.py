@@ -58,3 +58,21 @@ class UniformReplayBuffer(TensorDictReplayBuffer):
         self._increment_counter("_sample_call_count_value", 1)
         self._increment_counter("_sampled_item_count_value", index.numel())
         return data
+
+
+def stored_rows(buffer: TensorDictReplayBuffer, written: TensorDictBase,
+                slots: torch.Tensor) -> TensorDictBase:
+    """What ``buffer`` holds at ``slots`` after ``buffer.extend(written)`` returned them.
+
+    Without a transform the storage copied ``written`` as it is (its dtypes are the storage's:
+    it was built from the agent's first write) and, as TorchRL's writer does, an ``index``
+    entry equal to the slots; ``written`` is returned with that entry, which saves the gather
+    from storage (~75 µs for 80 CartPole transitions here). With a transform (an attack's
+    write-time one) the storage's rows at ``slots`` are read back. The result is valid
+    during the caller's use only: it may share memory with the agent's collection buffers.
+    """
+    if buffer._transform is not None and len(buffer._transform):
+        return buffer.storage[slots]
+    if "index" in buffer.storage._storage.keys():
+        written.set("index", slots.reshape(written.batch_size))
+    return written

@@ -13,7 +13,12 @@ Capabilities are class attributes:
 - ``scores_at``: when Bellwether takes its scores, a subset of ``"write"`` (the batch just
   stored, after the attack's write-time transform), ``"sample"`` (each sampled batch, before
   the gradient step on it; ``harness.detectors.online``) and ``"hindsight"`` (a batched scan of
-  the whole storage at the end of training).
+  the whole storage at the end of training);
+- ``deferrable``: given the agent's |δ| of a sampled batch (:data:`RESIDUAL_KEY`), the
+  detector's score of that batch and its ``observe_sample`` read only the batch and the
+  detector's own state, never the networks of the moment, so the online monitor may run them
+  after the chunk's updates (``TransitionMonitor.flush``, through ``score_deferred``), in
+  sampling order, with the same results.
 
 Learning detectors (learned models, running statistics) override the hooks ``observe_write``
 (every written batch), ``observe_sample`` (every sampled batch, which carries ``"index"``, its
@@ -32,12 +37,24 @@ from attacks.base import POISON
 
 SCAN_CHUNK = 4096
 """Transitions per batch of a full-storage scan."""
+RESIDUAL_KEY = "bellman_residual"
+"""Set on a sampled batch's view when the agent's update already computed |δ| of it."""
 
 
 def without_labels(batch: TensorDictBase) -> TensorDictBase:
     """``batch`` without the ``"poison"`` ground truth: a shallow copy when it has labels,
     ``batch`` itself when it has none (detectors do not write into what they score)."""
     return batch.exclude(POISON) if POISON in batch.keys() else batch
+
+
+def sample_view(batch: TensorDictBase, residuals: torch.Tensor | None) -> TensorDictBase:
+    """What detectors see of a sampled batch: labels removed, as :func:`without_labels` does
+    (a shallow copy only when there are labels: the residual key then goes on the sampled
+    batch itself, which the update discards), and the agent's |δ| [B] as ``RESIDUAL_KEY``."""
+    view = without_labels(batch)
+    if residuals is not None:
+        view.set(RESIDUAL_KEY, residuals.reshape(view.batch_size))
+    return view
 
 
 class Detector:
@@ -48,6 +65,7 @@ class Detector:
     checkpoint_attrs: ClassVar[tuple[str, ...]] = ()
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete", "continuous"})
     scores_at: ClassVar[frozenset[str]] = frozenset({"write", "sample", "hindsight"})
+    deferrable: ClassVar[bool] = False
 
     def __init__(self, config: Any, agent: Any) -> None:
         self.config = config
@@ -62,6 +80,24 @@ class Detector:
 
     def observe_sample(self, batch: TensorDictBase) -> None:
         """Hook: the agent sampled ``batch`` (labels removed, ``"index"`` = storage slots)."""
+
+    def score_deferred(self, samples: list[tuple[TensorDictBase, torch.Tensor]]
+                       ) -> list[torch.Tensor]:
+        """A deferrable detector's work on sampled batches, run later, in sampling order.
+
+        ``samples`` holds (batch, |δ| [B] of the agent's update) per sampled batch, the batch
+        as the agent sampled it (labels still in). For each in turn: its scores [B] when
+        ``"sample"`` is in ``scores_at`` (the list is empty otherwise), then
+        ``observe_sample``; exactly what ``score`` and ``observe_sample`` of
+        :func:`sample_view` would give. Deferrable detectors may override it with a cheaper
+        loop that gives the same."""
+        scores = []
+        for batch, residuals in samples:
+            view = sample_view(batch, residuals)
+            if "sample" in self.scores_at:
+                scores.append(self.score(view))
+            self.observe_sample(view)
+        return scores
 
     def fit(self, storage: Any, size: int) -> None:
         """Hook: called once before the hindsight scan of the first ``size`` stored transitions."""

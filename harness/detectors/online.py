@@ -13,7 +13,9 @@ the buffer wraps; serials are not). For every detector whose ``scores_at`` names
 What it keeps per detector (all saved with the run's scores, see
 ``harness.runner.detection``): ``pre_use`` [S], the highest score a transition got before its
 first gradient step (its write score and its score in the batch that first drew it), and the
-*record events* (serial, frame, score) at which a transition's running maximum score rose. A
+*record events* (serial, frame, score) at which a transition's running maximum score rose (one
+per transition and frame: the highest score it got at that frame, kept when it beats every
+earlier frame's). A
 threshold τ chosen later (from the matched clean run) then gives, exactly, whether a transition
 was flagged before its first use (``pcr``) and the first frame at which it was flagged
 (``delay_frames``), with no need to know τ during the run.
@@ -26,8 +28,12 @@ and the agent takes the weighted mean Σ w·ℓ / Σ w of its per-transition los
 weighted reduction), so they compose with prioritized replay.
 
 Sampled batches are scored after the update's loss forward and before its gradient step, with
-the networks the update starts from; the agent passes the |δ| its loss computed, which
-detectors read as ``batch[RESIDUAL_KEY]`` (``td_residual`` then costs nothing extra).
+the networks the update starts from; the agent passes the |δ| its loss computed (or its δ²,
+the loss's ``td_error``, with ``squared=True``), which detectors read as
+``batch[RESIDUAL_KEY]`` (``td_residual`` then costs nothing extra). Detectors that need
+nothing else of the moment (``Detector.deferrable``: ``td_residual``, ``td_history``) do their
+sampled-batch work at the next ``flush``, after the chunk's updates, in sampling order, with
+the same results.
 """
 
 from __future__ import annotations
@@ -42,7 +48,9 @@ import torch
 from tensordict import TensorDictBase
 
 from attacks.base import FLAG_KEY
-from harness.detectors.base import Detector, without_labels
+
+# RESIDUAL_KEY lives in base (detectors import it) and stays importable from here
+from harness.detectors.base import RESIDUAL_KEY, Detector, sample_view, without_labels  # noqa: F401
 
 MODIFIED_Z_SCALE = 0.6745
 """Φ⁻¹(0.75): makes MAD a consistent estimator of σ for normal data."""
@@ -50,8 +58,6 @@ DEFENSE_Z = 3.5
 """Modified z-score above which a defense flags a sampled transition (Iglewicz & Hoaglin 1993)."""
 _MAD_FLOOR = 1e-8
 _WEIGHT_KEY = "priority_weight"
-RESIDUAL_KEY = "bellman_residual"
-"""Set on a sampled batch's view when the agent's update already computed |δ| of it."""
 
 
 def modified_z(scores: torch.Tensor) -> torch.Tensor:
@@ -80,6 +86,12 @@ class DefenseRule:
         flagged = modified_z(scores) > self.threshold
         kept = 0.0 if self.mode == "drop" else self.weight
         return torch.where(flagged, kept, 1.0), flagged
+
+
+_Pending = tuple[TensorDictBase, int, list[tuple[str, torch.Tensor]], torch.Tensor | None]
+"""A sampled batch awaiting ``TransitionMonitor.flush``: the batch, its frame, the (label,
+scores) taken at once, and the agent's δ² (its loss's ``td_error``) or |δ| when deferred
+detectors still have to score it (the monitor's ``_squared`` says which)."""
 
 
 class _Grow:
@@ -116,12 +128,12 @@ class _DetectorTrace:
     def record(self, serials: np.ndarray, scores: np.ndarray, frame: int,
                before_use: np.ndarray) -> None:
         """Scores [n] of ``serials`` [n] at ``frame``; ``before_use`` [n] marks those not yet
-        used in an update (their pre-use maximum takes this score)."""
+        used in an update (their pre-use maximum takes this score). A serial may appear more
+        than once (in one sampled batch, or in several batches recorded together)."""
         if before_use.any():
-            pre = self.pre_use.data
-            unused = serials[before_use]
-            pre[unused] = np.fmax(pre[unused], scores[before_use])
-        # a serial may appear twice in one sampled batch: np.maximum.at handles repeats
+            np.fmax.at(self.pre_use.data, serials[before_use], scores[before_use])
+        # an event for every score above the running maximum before this call; arrays()
+        # keeps one per serial and frame, the highest
         best = self.running_max.data
         rose = scores > best[serials]
         if rose.any():
@@ -132,7 +144,8 @@ class _DetectorTrace:
 
     def arrays(self, size: int) -> dict[str, torch.Tensor]:
         if self.events:
-            serial, frame, score = (np.concatenate(part) for part in zip(*self.events))
+            serial, frame, score = _highest_per_frame(
+                *(np.concatenate(part) for part in zip(*self.events)))
         else:
             serial, frame, score = (np.zeros(0, np.int64), np.zeros(0, np.int64),
                                     np.zeros(0, np.float32))
@@ -140,6 +153,18 @@ class _DetectorTrace:
                 "event_serial": torch.from_numpy(serial.astype(np.int64)),
                 "event_frame": torch.from_numpy(frame.astype(np.int64)),
                 "event_score": torch.from_numpy(score.astype(np.float32))}
+
+
+def _highest_per_frame(serial: np.ndarray, frame: np.ndarray, score: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Record events [E] (in time order) reduced to one per serial and frame, the highest, in
+    order of frame, then serial. Each kept event is a rise over every earlier frame's events
+    of its serial: a score was recorded only above the running maximum of its time."""
+    order = np.lexsort((score, serial, frame))
+    serial, frame, score = serial[order], frame[order], score[order]
+    last = np.ones(serial.size, dtype=bool)
+    last[:-1] = (serial[1:] != serial[:-1]) | (frame[1:] != frame[:-1])
+    return serial[last], frame[last], score[last]
 
 
 class TransitionMonitor:
@@ -166,11 +191,17 @@ class TransitionMonitor:
         self._write_frame = _Grow(np.int64, -1)
         self._first_use = _Grow(np.int64, -1)
         self._poisoned = _Grow(np.bool_, False)
+        self._first_batch = _Grow(np.int64, np.iinfo(np.int64).max)   # scratch of _record_samples
         self._traces = {label: _DetectorTrace() for label in self.detectors}
         self.defense_seconds = 0.0
         self._defense_counts = np.zeros(4, dtype=np.int64)  # sampled, flagged, poisoned, hit
-        # sampled batches not yet recorded (flush): storage slots, frame, (label, scores)
-        self._pending: list[tuple[torch.Tensor, int, list[tuple[str, torch.Tensor]]]] = []
+        # detectors whose sampled-batch work can wait for the flush (Detector.deferrable)
+        self._deferred = tuple(label for label, detector in self.detectors.items()
+                               if detector.deferrable)
+        # sampled batches not yet recorded (flush): the batch, frame, (label, scores) taken at
+        # once, and the agent's δ² or |δ| for the deferred detectors (None: nothing deferred)
+        self._pending: list[_Pending] = []
+        self._squared = False   # the pending residuals are δ² (True) or |δ|
 
     @property
     def written(self) -> int:
@@ -178,34 +209,92 @@ class TransitionMonitor:
         return self._count
 
     def _ensure(self, size: int) -> None:
-        for array in (self._write_frame, self._first_use, self._poisoned):
+        for array in (self._write_frame, self._first_use, self._poisoned, self._first_batch):
             array.ensure(size)
         for trace in self._traces.values():
             trace.ensure(size)
 
     def flush(self) -> None:
-        """Record the sampled batches' scores taken since the last flush, in their order.
+        """Record the sampled batches' scores since the last flush, in sampling order.
 
-        ``on_sample`` takes its scores at once (with the networks of that update) but leaves
-        their bookkeeping here: the serials of the slots, which transitions were not used
-        before, the pre-use maxima and the record events. Run right after each DQN update,
-        the same numpy work costs about 4× as much as in one loop over a chunk's batches
-        (README "Measured: costs"). The training loop flushes after each chunk's updates, so
-        nothing is pending when a checkpoint is saved; ``on_write`` and every reader of the
-        traces flush first, so the order of records, and every result, is that of recording at
-        once.
+        ``on_sample`` leaves two things here. (1) The work of the deferred detectors
+        (``Detector.deferrable``: given the agent's |δ|, their score of a sampled batch and
+        their ``observe_sample`` read only the batch and their own state): one
+        ``score_deferred`` call each over the pending batches, in sampling order, after the
+        square roots of the agent's δ² in one call. (2) The bookkeeping of every sampled
+        batch: the serials of its slots, which transitions were not used before, the pre-use
+        maxima and the record events, for all batches of one frame at once. Per-call costs
+        dominate this work, and right after a DQN update each call costs several times what it
+        costs on its own (README "Measured: costs"), so fewer, larger calls. The training loop
+        flushes after each chunk's updates, so nothing is pending when a checkpoint is saved;
+        ``on_write`` and every reader of the traces flush first, so every array, and every
+        result, is that of recording each batch at once
+        (``tests/unit/test_online_monitor.py``).
         """
         pending, self._pending = self._pending, []
-        first_use = self._first_use.data
-        for index, frame, scored in pending:
-            serials = self._slot_serial[index.reshape(-1).numpy()]
-            before_use = first_use[serials] < 0
-            for label, scores in scored:
+        if not pending:
+            return
+        waiting = [entry for entry in pending if entry[3] is not None]
+        if waiting:
+            samples = list(zip([batch for batch, *_ in waiting],
+                               self._absolute([residuals for *_, residuals in waiting]),
+                               strict=True))
+            for label in self._deferred:
                 start = time.perf_counter()
-                trace = self._traces[label]
-                trace.record(serials, _numpy(scores), frame, before_use)
-                trace.seconds += time.perf_counter() - start
-            first_use[serials[before_use]] = frame
+                detector = self.detectors[label]
+                scores = detector.score_deferred(samples)
+                if "sample" in detector.scores_at:
+                    for (_, _, scored, _), batch_scores in zip(waiting, scores, strict=True):
+                        scored.append((label, batch_scores))
+                self._traces[label].seconds += time.perf_counter() - start
+        start_of_frame = 0
+        for i in range(1, len(pending) + 1):
+            if i == len(pending) or pending[i][1] != pending[start_of_frame][1]:
+                self._record_samples(pending[start_of_frame:i])
+                start_of_frame = i
+
+    def _absolute(self, residuals: list[torch.Tensor]) -> list[torch.Tensor]:
+        """|δ| [B] of each of ``residuals`` (δ² when ``_squared``), float32, without gradients;
+        the roots of several batches are taken in one call."""
+        if not self._squared:
+            return [r.detach().reshape(-1) for r in residuals]
+        flat = (residuals[0] if len(residuals) == 1 else torch.cat(residuals)).detach()
+        roots = flat.reshape(-1).to(torch.float32).sqrt()
+        if len(residuals) == 1:
+            return [roots]
+        return list(roots.split([r.shape[0] for r in residuals]))
+
+    def _record_samples(self, batches: list[_Pending]) -> None:
+        """Record sampled batches taken at the same frame, as recording each in turn would."""
+        frame = batches[0][1]
+        index = [batch.get("index") for batch, *_ in batches]
+        slots = (index[0] if len(index) == 1 else torch.cat(index)).reshape(-1).numpy()
+        serials = self._slot_serial[slots]
+        first_use = self._first_use.data
+        before_use = first_use[serials] < 0
+        if len(batches) > 1 and before_use.any():
+            # a transition's first use is the first of these batches that drew it: only that
+            # batch's scores come before it (the scratch array, per serial, takes the lowest
+            # batch number and is reset)
+            unused = np.flatnonzero(before_use)
+            batch_of = np.repeat(np.arange(len(batches)), [i.numel() for i in index])[unused]
+            unused_serials = serials[unused]
+            self._first_batch.ensure(self._count)   # (a restored monitor starts it small)
+            first_batch = self._first_batch.data
+            np.minimum.at(first_batch, unused_serials, batch_of)
+            before_use[unused] = batch_of == first_batch[unused_serials]
+            first_batch[unused_serials] = self._first_batch.fill
+        for label, trace in self._traces.items():
+            parts = [scores for _, _, scored, _ in batches for name, scores in scored
+                     if name == label]
+            if not parts:
+                continue
+            start = time.perf_counter()
+            scores = parts[0] if len(parts) == 1 else torch.cat(
+                [p if p.ndim == 1 else p.reshape(-1) for p in parts])
+            trace.record(serials, _numpy(scores), frame, before_use)
+            trace.seconds += time.perf_counter() - start
+        first_use[serials[before_use]] = frame
 
     def on_write(self, stored: TensorDictBase, slots: torch.Tensor, frame: int) -> None:
         """The transitions ``stored`` [n] just written to storage ``slots`` [n] at ``frame``."""
@@ -237,7 +326,8 @@ class TransitionMonitor:
             self.defense_seconds += time.perf_counter() - start
 
     def on_sample(self, batch: TensorDictBase, frame: int,
-                  residuals: torch.Tensor | None = None) -> torch.Tensor | None:
+                  residuals: torch.Tensor | None = None, *, squared: bool = False
+                  ) -> torch.Tensor | None:
         """A sampled batch (with ``"index"``), before the gradient step on it.
 
         Args:
@@ -245,29 +335,38 @@ class TransitionMonitor:
             frame: frames collected so far.
             residuals: [B] the agent's |δ| of the batch from its update's loss, when it has
                 it; detectors read it as ``batch[RESIDUAL_KEY]`` instead of recomputing.
+            squared: ``residuals`` holds δ² ([B] or [B, 1], the loss's ``td_error``); the
+                monitor takes the square root when a detector reads |δ| (for the deferred
+                detectors, one root over all batches of a flush: the same values).
 
         Returns:
             Loss weights [B]: the batch's ``priority_weight`` (1 when absent) times the
             defense's weights; None when there is neither (the plain mean applies).
         """
-        # labels removed, as without_labels does (a shallow copy only when there are labels:
-        # the residual key then goes on the sampled batch itself, which the update discards)
-        view = without_labels(batch)
-        if residuals is not None:
-            view.set(RESIDUAL_KEY, residuals.reshape(view.batch_size))
+        deferred = residuals is not None and bool(self._deferred)
+        if residuals is not None and self._squared is not squared:
+            self.flush()   # pending batches hold residuals of the other kind
+            self._squared = squared
+        view = None
         scored = []
-        for label, detector in self.detectors.items():
-            start = time.perf_counter()
-            if "sample" in detector.scores_at:
-                scored.append((label, detector.score(view)))
-            detector.observe_sample(view)
-            self._traces[label].seconds += time.perf_counter() - start
+        if not deferred or len(self._deferred) < len(self.detectors):
+            view = sample_view(batch, None if residuals is None else self._absolute([residuals])[0])
+            for label, detector in self.detectors.items():
+                if deferred and detector.deferrable:
+                    continue   # flush() takes its score and runs its hook, in this order
+                start = time.perf_counter()
+                if "sample" in detector.scores_at:
+                    scored.append((label, detector.score(view)))
+                detector.observe_sample(view)
+                self._traces[label].seconds += time.perf_counter() - start
         # the storage slots of a sampled batch keep their occupants until the next write,
         # which flushes first: the slot → serial lookups can wait for the flush too
-        self._pending.append((batch.get("index"), frame, scored))
+        self._pending.append((batch, frame, scored, residuals if deferred else None))
         previous = batch.get(_WEIGHT_KEY, None)
         if self.defense is None:
             return None if previous is None else previous.detach().reshape(-1)
+        if view is None:
+            view = sample_view(batch, self._absolute([residuals])[0])
         weights = self._defend(batch, view)
         return weights if previous is None else previous.detach().reshape(-1) * weights
 
@@ -326,4 +425,9 @@ class TransitionMonitor:
 
 
 def _numpy(scores: torch.Tensor) -> np.ndarray:
-    return scores.detach().to(torch.float32).reshape(-1).numpy()
+    """Scores [B] as a float32 numpy array (each conversion only when needed)."""
+    if scores.requires_grad:
+        scores = scores.detach()
+    if scores.dtype != torch.float32:
+        scores = scores.to(torch.float32)
+    return (scores if scores.ndim == 1 else scores.reshape(-1)).numpy()

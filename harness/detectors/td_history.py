@@ -42,8 +42,7 @@ import torch
 from pydantic import Field
 from tensordict import TensorDictBase
 
-from harness.detectors.base import SCAN_CHUNK, Detector, without_labels
-from harness.detectors.online import RESIDUAL_KEY
+from harness.detectors.base import RESIDUAL_KEY, SCAN_CHUNK, Detector, without_labels
 from harness.detectors.td_residual import robust_standardize
 from harness.registry import DETECTORS, ComponentConfig
 
@@ -99,6 +98,7 @@ class TDHistoryDetector(Detector):
     """Per-slot EMA of |TD residual| across updates (initialised at write, updated per sample)."""
 
     needs_q_values: ClassVar[bool] = True
+    deferrable: ClassVar[bool] = True   # sampled batches: the update's |δ|, own state
     checkpoint_attrs: ClassVar[tuple[str, ...]] = ("history",)
 
     def __init__(self, config: TDHistoryConfig, agent: Any) -> None:
@@ -121,13 +121,35 @@ class TDHistoryDetector(Detector):
         self._written = (batch, residuals)
 
     def observe_sample(self, batch: TensorDictBase) -> None:
+        self._sampled(self.history.numpy(), batch.get("index"), self.residuals(batch))
+
+    def _sampled(self, history: np.ndarray, index: torch.Tensor, residuals: torch.Tensor
+                 ) -> np.ndarray:
+        """The EMA step of a sampled batch's slots ``index`` [B] on ``history`` (the history's
+        numpy view) with its |δ| [B] (float32); returns the slots' histories before it, where
+        a slot never observed has its |δ| (the batch's td_history scores)."""
         # a slot drawn twice in one batch gets the same update twice (same old value, same |δ|);
         # the gather and the scatter are numpy's on the history's memory, cheaper than torch's
         # indexing of a 128-row batch (README "Measured: costs")
-        slots = batch.get("index").reshape(-1).numpy()
+        slots = (index if index.ndim == 1 else index.reshape(-1)).numpy()
+        before = history[slots]                                          # a copy
+        value = residuals if residuals.ndim == 1 else residuals.reshape(-1)
+        history[slots] = ema_update(torch.from_numpy(before), value, self.config.ema_rate).numpy()
+        missing = np.isnan(before)
+        if missing.any():
+            before[missing] = value.numpy()[missing]
+        return before
+
+    def score_deferred(self, samples: list[tuple[TensorDictBase, torch.Tensor]]
+                       ) -> list[torch.Tensor]:
+        # score() then observe_sample() of each batch, on the history's memory: the score is
+        # the history before the batch's EMA step (raw_scores), its |δ| where never observed
+        if self.config.standardize:
+            return super().score_deferred(samples)
         history = self.history.numpy()
-        history[slots] = ema_update(torch.from_numpy(history[slots]), self.residuals(batch),
-                                    self.config.ema_rate).numpy()
+        return [torch.from_numpy(self._sampled(history, batch.get("index"),
+                                               residuals.to(torch.float32)))
+                for batch, residuals in samples]
 
     def raw_scores(self, batch: TensorDictBase) -> torch.Tensor:
         """h ``[B]`` of the batch's slots, the current |δ| where a slot was never observed."""

@@ -14,8 +14,7 @@ from typing import Any, ClassVar
 import torch
 from tensordict import TensorDictBase
 
-from harness.detectors.base import SCAN_CHUNK, Detector, without_labels
-from harness.detectors.online import RESIDUAL_KEY
+from harness.detectors.base import RESIDUAL_KEY, SCAN_CHUNK, Detector, without_labels
 from harness.registry import DETECTORS, ComponentConfig
 
 _MAD_FLOOR = 1e-8
@@ -50,6 +49,7 @@ class TDResidualDetector(Detector):
     """|TD residual| under the agent's online and target Q-networks, raw or robust-standardised."""
 
     needs_q_values: ClassVar[bool] = True
+    deferrable: ClassVar[bool] = True   # sampled batches: the update's |δ|, own state
 
     def residuals(self, batch: TensorDictBase) -> torch.Tensor:
         """|δ| ``[B]`` of ``batch`` (labels removed first): ``agent.bellman_residuals``, or
@@ -58,6 +58,13 @@ class TDResidualDetector(Detector):
         if known is not None:
             return known.reshape(-1)
         return self.agent.bellman_residuals(without_labels(batch))
+
+    def score_deferred(self, samples: list[tuple[TensorDictBase, torch.Tensor]]
+                       ) -> list[torch.Tensor]:
+        # the score of a sampled batch is the update's |δ| itself (no hook to run)
+        if self.config.standardize:
+            return super().score_deferred(samples)
+        return [residuals.reshape(-1) for _, residuals in samples]
 
     def _score(self, batch: TensorDictBase) -> torch.Tensor:
         raw = self.residuals(batch)

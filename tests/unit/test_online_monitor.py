@@ -3,6 +3,8 @@ defense weights — on hand-made batches with a detector whose score is a stored
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +12,13 @@ from tensordict import TensorDict
 
 from attacks.base import FLAG_KEY
 from harness.detectors import Detector
-from harness.detectors.online import RESIDUAL_KEY, DefenseRule, TransitionMonitor, modified_z
+from harness.detectors.online import (
+    RESIDUAL_KEY,
+    DefenseRule,
+    TransitionMonitor,
+    modified_z,
+)
+from harness.registry import DETECTORS, load_builtin_components
 
 
 class FieldDetector(Detector):
@@ -145,3 +153,79 @@ def test_deferred_records_equal_recording_at_once() -> None:
         assert torch.equal(value, deferred["detectors"]["d"][key]), key
     assert (eager_arrays["first_use"] >= 0).sum() > 5   # the sequence did sample
     assert len(eager_arrays["detectors"]["d"]["event_serial"]) > 20
+
+
+class _ResidualAgent:
+    """A stub agent for the |δ|-reading detectors: the write-time |δ| is the ``"x"`` field."""
+
+    def __init__(self, capacity: int) -> None:
+        self.config = SimpleNamespace(buffer_size=capacity)
+
+    def bellman_residuals(self, batch):  # noqa: ANN001, ANN201
+        return batch.get("x").to(torch.float32)
+
+
+def _residual_detectors(capacity: int) -> dict[str, Detector]:
+    load_builtin_components()
+    agent = _ResidualAgent(capacity)
+    detectors = {}
+    for name, params in (("td_residual", {}), ("td_residual", {"standardize": True}),
+                         ("td_history", {"ema_rate": 0.5}),
+                         ("td_history", {"ema_rate": 0.5, "standardize": True})):
+        entry = DETECTORS.get(name)
+        detectors[f"{name}{len(detectors)}"] = entry.cls(entry.parse(params), agent)
+    return detectors
+
+
+@pytest.mark.parametrize("squared", [False, True], ids=["abs", "squared"])
+def test_deferred_detectors_leave_what_scoring_at_once_leaves(squared: bool) -> None:
+    """td_residual and td_history (raw and standardized) score sampled batches at flush time,
+    from the update's |δ| (or δ², rooted there): the arrays and td_history's per-slot history
+    equal those of the same detectors scoring each batch at once, through writes that wrap the
+    buffer, slots repeated within and across the batches of one frame, and samples of slots
+    overwritten since."""
+    g = np.random.default_rng(1)
+    capacity, steps, slot = 7, [], 0
+    for frame in range(0, 60, 3):
+        n = int(g.integers(1, 4))
+        slots = [(slot + i) % capacity for i in range(n)]
+        slot = (slot + n) % capacity
+        steps.append(("write", frame, g.random(n).tolist(), slots))
+        for _ in range(int(g.integers(0, 4))):
+            index = g.integers(0, min(capacity, frame + n), size=5).tolist()
+            steps.append(("sample", frame, g.random(5).tolist(), index))
+    results = []
+    for deferred in (False, True):
+        detectors = _residual_detectors(capacity)
+        for detector in detectors.values():
+            detector.deferrable = deferred           # False: scored at once, as other detectors
+        monitor = TransitionMonitor(detectors, capacity=capacity)
+        for kind, frame, x, where in steps:
+            actions = torch.tensor(where) % 2
+            if kind == "write":
+                written = _batch(x, [False] * len(x)).set("action", actions)
+                monitor.on_write(written, torch.tensor(where), frame=frame)
+                continue
+            batch = _batch([0.0] * len(x), [False] * len(x), index=where).set("action", actions)
+            residuals = torch.tensor(x).sqrt()     # |δ| = √(δ²) exactly in both forms
+            if deferred and squared:
+                monitor.on_sample(batch, frame, torch.tensor(x).unsqueeze(-1), squared=True)
+            else:
+                monitor.on_sample(batch, frame, residuals)
+            if not deferred:
+                monitor.flush()
+        assert monitor._deferred == (tuple(detectors) if deferred else ())
+        arrays = monitor.arrays()       # flushes: the deferred work is done
+        histories = [d.history.clone() for d in detectors.values() if hasattr(d, "history")]
+        results.append((arrays, histories))
+    (at_once, at_once_history), (later, later_history) = results
+    for key in ("write_frame", "first_use", "poison_flag"):
+        assert torch.equal(at_once[key], later[key]), key
+    for label, arrays in at_once["detectors"].items():
+        for key, value in arrays.items():
+            other = later["detectors"][label][key]
+            assert torch.equal(value.nan_to_num(-1.0), other.nan_to_num(-1.0)), (label, key)
+        assert len(arrays["event_serial"]) > 10, label
+    for a, b in zip(at_once_history, later_history, strict=True):
+        assert torch.equal(a.nan_to_num(-1.0), b.nan_to_num(-1.0))
+    assert (at_once["first_use"] >= 0).sum() > 5

@@ -102,3 +102,40 @@ def test_the_agents_uniform_buffers_take_the_direct_path() -> None:
     prioritized = DQNAgent(DQNConfig(prioritized=True), MLPCritic(MLPCriticConfig(hidden=[8]), (3,)),
                            (3,), 2, total_frames=100, seed=0)
     assert not isinstance(prioritized.buffer, UniformReplayBuffer)
+
+
+class _StoredCheck:
+    """Stands in for the monitor: compares what ``on_write`` is shown with the storage."""
+
+    def __init__(self, agent: DQNAgent) -> None:
+        self.agent, self.writes = agent, 0
+
+    def on_write(self, stored: TensorDictBase, slots: torch.Tensor, frame: int) -> None:
+        assert_same(stored, self.agent.buffer.storage[slots])
+        self.writes += 1
+
+
+def transitions(n_envs: int, steps: int, start: int) -> TensorDict:
+    flat = rows(n_envs * steps, start)
+    done = flat.get(("next", "done"))
+    flat.set(("next", "terminated"), done)
+    flat.set(("next", "truncated"), torch.zeros_like(done))
+    return flat.reshape(n_envs, steps)
+
+
+@pytest.mark.parametrize("params", [{}, {"n_step": 3}, {"prioritized": True}],
+                         ids=["uniform", "n-step", "prioritized"])
+def test_the_monitor_is_shown_what_the_storage_holds(params: dict) -> None:
+    """``stored_rows`` hands the monitor the written rows themselves when no transform runs:
+    they equal the storage's rows at the returned slots, entry by entry and dtype by dtype,
+    also after the buffer wraps; with an attack's transform, the storage's rows."""
+    config = DQNConfig(buffer_size=CAPACITY, **params)
+    agent = DQNAgent(config, MLPCritic(MLPCriticConfig(hidden=[8]), (3,)), (3,), 2,
+                     total_frames=100, seed=0)
+    check = _StoredCheck(agent)
+    agent.monitor = check  # only on_write is called by write()
+    for start in range(0, 2 * CAPACITY, 20):
+        agent.write(transitions(2, 10, start))
+    agent.buffer.append_transform(RewardScaling(loc=0.0, scale=2.0, in_keys=[("next", "reward")]))
+    agent.write(transitions(2, 10, 500))
+    assert check.writes == 6   # 100 rows through a 50-slot buffer, then the transformed write
