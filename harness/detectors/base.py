@@ -18,7 +18,9 @@ Capabilities are class attributes:
   detector's score of that batch and its ``observe_sample`` read only the batch and the
   detector's own state, never the networks of the moment, so the online monitor may run them
   after the chunk's updates (``TransitionMonitor.flush``, through ``score_deferred``), in
-  sampling order, with the same results.
+  sampling order, with the same results. A subclass inherits both; one that changes what it
+  scores or learns must check them (``td_residual``'s and ``td_history``'s ``score_deferred``
+  skip ``score`` for speed).
 
 Learning detectors (learned models, running statistics) override the hooks ``observe_write``
 (every written batch), ``observe_sample`` (every sampled batch, which carries ``"index"``, its
