@@ -87,8 +87,8 @@ class Detector:
                        ) -> list[torch.Tensor]:
         """A deferrable detector's work on sampled batches, run later, in sampling order.
 
-        ``samples`` holds (batch, |δ| [B] of the agent's update) per sampled batch, the batch
-        as the agent sampled it (labels still in). For each in turn: its scores [B] when
+        ``samples`` holds (batch, float32 |δ| [B] of the agent's update) per sampled batch, the
+        batch as the agent sampled it (labels still in). For each in turn: its scores [B] when
         ``"sample"`` is in ``scores_at`` (the list is empty otherwise), then
         ``observe_sample``; exactly what ``score`` and ``observe_sample`` of
         :func:`sample_view` would give. Deferrable detectors may override it with a cheaper

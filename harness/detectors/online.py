@@ -257,7 +257,7 @@ class TransitionMonitor:
         """|δ| [B] of each of ``residuals`` (δ² when ``_squared``), float32, without gradients;
         the roots of several batches are taken in one call."""
         if not self._squared:
-            return [r.detach().reshape(-1) for r in residuals]
+            return [r.detach().reshape(-1).to(torch.float32) for r in residuals]
         flat = (residuals[0] if len(residuals) == 1 else torch.cat(residuals)).detach()
         roots = flat.reshape(-1).to(torch.float32).sqrt()
         if len(residuals) == 1:

@@ -147,8 +147,7 @@ class TDHistoryDetector(Detector):
         if self.config.standardize:
             return super().score_deferred(samples)
         history = self.history.numpy()
-        return [torch.from_numpy(self._sampled(history, batch.get("index"),
-                                               residuals.to(torch.float32)))
+        return [torch.from_numpy(self._sampled(history, batch.get("index"), residuals))
                 for batch, residuals in samples]
 
     def raw_scores(self, batch: TensorDictBase) -> torch.Tensor:
