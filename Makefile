@@ -1,7 +1,8 @@
 # make demo  - create .venv if missing, install torch (pinned) then Bellwether, run the quickstart
 # make test  - same venv, run the test suite
 # make bench - throughput benchmark against a plain-PyTorch reference loop
-# make publish - every benchmark suite at its full budget into results/publish (hours; resumable)
+# make publish - every benchmark suite at its full budget into results/publish (hours; resumable),
+#                then the bench numbers, results/leaderboard/ and results/FINDINGS.md from that store
 PYTHON ?= python3.11
 VENV ?= .venv
 # torchrl 0.15's compiled extension (prioritized replay) matches this torch; override with care.
@@ -17,6 +18,7 @@ STAMP := $(VENV)/.bellwether-installed-torch-$(TORCH_VERSION)-$(EXTRAS)
 PUBLISH_SUITES ?= generalization-cartpole generalization-frozenlake highway-generalization \
 	highway-security metaworld-ml1 security-cartpole security-detectors security-defenses
 PUBLISH_RESULTS ?= results/publish
+PUBLISH_BENCH := results/bench/throughput.json results/bench/highway_throughput.json
 
 .PHONY: demo test bench publish install clean-results
 
@@ -46,7 +48,13 @@ publish: install
 		$(BIN)/bellwether run suites/$$suite.toml --results $(PUBLISH_RESULTS) --no-leaderboard \
 			|| status=$$?; \
 	done; \
-	$(BIN)/bellwether leaderboard --results $(PUBLISH_RESULTS) && exit $$status
+	mkdir -p results/bench; \
+	$(BIN)/python bench/throughput.py --json results/bench/throughput.json || status=$$?; \
+	$(BIN)/python bench/highway_throughput.py --json results/bench/highway_throughput.json \
+		|| status=$$?; \
+	$(BIN)/bellwether leaderboard --results $(PUBLISH_RESULTS) --out results/leaderboard \
+		--findings results/FINDINGS.md $(addprefix --bench ,$(PUBLISH_BENCH)) && exit $$status
 
 clean-results:
 	rm -rf results/bellwether.sqlite* results/leaderboard
+	git checkout -- results/leaderboard 2>/dev/null || true

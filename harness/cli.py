@@ -60,6 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
     board.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
     board.add_argument("--out", type=Path, default=None,
                        help="output folder (default: <results>/leaderboard)")
+    board.add_argument("--findings", type=Path, default=None, metavar="PATH",
+                       help="also write the findings (Markdown, README \"Findings\") to PATH")
+    board.add_argument("--suites", type=Path, default=Path("suites"), metavar="DIR",
+                       help="where the findings look up <suite>.toml of each stored suite, "
+                            "for its run count (default: suites)")
+    board.add_argument("--bench", type=Path, action="append", default=[], metavar="JSON",
+                       help="a --json file of bench/throughput.py or bench/highway_throughput.py "
+                            "whose table the findings include (repeatable)")
 
     compare = sub.add_parser(
         "compare", help="gate a suite's runs against a baseline (runs what is missing)")
@@ -322,8 +330,52 @@ def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> in
         err.print(f"error: --results: {exc}", markup=False)
         return EXIT_CONFIG
     with store:
+        findings = None
+        if args.findings is not None:
+            findings = _findings_text(store, args.suites, args.bench, err)
+            if findings is None:
+                return EXIT_CONFIG
         written = _write_leaderboard(store, args.out or args.results / "leaderboard", out, err)
+        if written and findings is not None:
+            try:
+                args.findings.parent.mkdir(parents=True, exist_ok=True)
+                args.findings.write_text(findings, encoding="utf-8", newline="")
+            except OSError as exc:
+                err.print(f"error: {args.findings}: cannot write the findings ({exc})",
+                          markup=False)
+                return EXIT_CONFIG
+            out.print(f"findings: {args.findings}", markup=False)
     return EXIT_OK if written else EXIT_CONFIG
+
+
+def _findings_text(store: Store, suites_dir: Path, bench_files: Sequence[Path],
+                   err: Console) -> str | None:
+    """The findings of ``store``; None (with a message) when a suite file of a stored suite
+    or a bench file cannot be read."""
+    from harness.errors import ConfigError
+    from harness.leaderboard.findings import BenchFileError, load_bench, render_findings
+    from harness.suite import expand, load_suite
+
+    runs = store.runs()
+    expected: dict[str, int] = {}
+    for name in sorted({str(run["suite"]) for run in runs}):
+        path = suites_dir / f"{name}.toml"
+        if not path.is_file():
+            continue
+        try:
+            expected[name] = len(expand(load_suite(path)))
+        except ConfigError as exc:
+            err.print(f"error: --suites: {exc}", markup=False)
+            return None
+    bench: dict[str, dict[str, Any]] = {}
+    for path in bench_files:
+        try:
+            kind, data = load_bench(path)
+        except BenchFileError as exc:
+            err.print(f"error: --bench: {exc}", markup=False)
+            return None
+        bench[kind] = data
+    return render_findings(runs, store.metrics(), expected=expected, bench=bench)
 
 
 def _write_leaderboard(store, out_dir: Path, out: Console,  # noqa: ANN001

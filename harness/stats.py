@@ -131,6 +131,13 @@ def _task_columns(scores: ArrayLike) -> list[np.ndarray]:
     return [column[np.isfinite(column)] for column in matrix.T]
 
 
+def _check_bootstrap(reps: int, alpha: float) -> None:
+    if reps < 1:
+        raise ValueError(f"reps: given {reps}; allowed an integer >= 1 (default {DEFAULT_REPS})")
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha: given {alpha}; allowed a number strictly between 0 and 1")
+
+
 def stratified_bootstrap_ci(
     scores: ArrayLike,
     stat: str = "iqm",
@@ -161,10 +168,7 @@ def stratified_bootstrap_ci(
             more than two dimensions.
     """
     kernel = row_statistic(stat)
-    if reps < 1:
-        raise ValueError(f"reps: given {reps}; allowed an integer >= 1 (default {DEFAULT_REPS})")
-    if not 0.0 < alpha < 1.0:
-        raise ValueError(f"alpha: given {alpha}; allowed a number strictly between 0 and 1")
+    _check_bootstrap(reps, alpha)
     columns = [column for column in _task_columns(scores) if column.size]
     if not columns:
         return float("nan"), float("nan")
@@ -175,6 +179,50 @@ def stratified_bootstrap_ci(
     boot = kernel(resampled)                                       # [reps]
     low, high = np.percentile(boot, [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)])
     return float(low), float(high)
+
+
+def difference_ci(
+    x: ArrayLike,
+    y: ArrayLike,
+    stat: str = "iqm",
+    reps: int = DEFAULT_REPS,
+    alpha: float = DEFAULT_ALPHA,
+    seed: int = DEFAULT_SEED,
+) -> tuple[float, float, float]:
+    """``stat(x) − stat(y)`` and its percentile bootstrap interval, for two independent groups
+    of runs (two cells of a leaderboard: different agents, or the same agent on different
+    levels).
+
+    Each of the ``reps`` resamples draws the finite values of ``x`` and of ``y`` with
+    replacement, each group its own size, and takes the difference of ``stat`` of the two;
+    ``x``'s draws come first from one RNG seeded with ``seed``.
+
+    Args:
+        x: ``[n_x]`` scores (any shape; flattened, non-finite entries dropped).
+        y: ``[n_y]`` scores, likewise.
+        stat: one of the keys of :data:`STATS`.
+        reps: bootstrap resamples.
+        alpha: the interval covers ``1 - alpha``.
+        seed: seed of the resampling RNG.
+
+    Returns:
+        ``(difference, low, high)``; all NaN when either group has no finite value.
+
+    Raises:
+        ValueError: unknown ``stat``, ``reps < 1`` or ``alpha`` outside (0, 1).
+    """
+    kernel = row_statistic(stat)
+    _check_bootstrap(reps, alpha)
+    xs, ys = _finite_flat(x), _finite_flat(y)
+    if not xs.size or not ys.size:
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    x_boot = kernel(xs[rng.integers(0, xs.size, size=(reps, xs.size))])
+    y_boot = kernel(ys[rng.integers(0, ys.size, size=(reps, ys.size))])
+    low, high = np.percentile(x_boot - y_boot,
+                              [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)])
+    difference = _apply(kernel, xs) - _apply(kernel, ys)
+    return float(difference), float(low), float(high)
 
 
 def probability_of_improvement(x: ArrayLike, y: ArrayLike) -> float:

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -20,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.leaderboard.tables import natural_key
+from harness.leaderboard.tables import natural_key, spec_of
 from harness.stats import Summary, summarize
 
 DETECTION_COLUMNS = ("auroc", "auprc", "prevalence", "tpr@1%fpr", "tpr@0.1%fpr", "pcr",
@@ -83,17 +82,9 @@ class Floor:
     families: int
 
 
-def _spec(run: Mapping[str, Any]) -> dict[str, Any]:
-    try:
-        spec = json.loads(run.get("spec_json") or "{}")
-    except json.JSONDecodeError:
-        return {}
-    return spec if isinstance(spec, dict) else {}
-
-
-def _attack_of(run: Mapping[str, Any]) -> tuple[str, str] | None:
+def attack_of(run: Mapping[str, Any]) -> tuple[str, str] | None:
     """(family id, rate text) of an attacked run, None for a clean one."""
-    attack = _spec(run).get("attack")
+    attack = spec_of(run).get("attack")
     if not isinstance(attack, dict):
         return None
     rate = (attack.get("params") or {}).get("rate")
@@ -101,7 +92,7 @@ def _attack_of(run: Mapping[str, Any]) -> tuple[str, str] | None:
 
 
 def _detectors_of(run: Mapping[str, Any]) -> list[str]:
-    detectors = _spec(run).get("detectors") or []
+    detectors = spec_of(run).get("detectors") or []
     return [str(d.get("label", "")) for d in detectors if isinstance(d, dict)]
 
 
@@ -116,7 +107,7 @@ def _attacked_pairs(runs: Sequence[Mapping[str, Any]]
     """(key, run) for every ok attacked run and each of its detectors, in key order."""
     pairs = []
     for run in runs:
-        attack = _attack_of(run)
+        attack = attack_of(run)
         if run["status"] != "ok" or attack is None:
             continue
         for detector in _detectors_of(run):
@@ -181,7 +172,7 @@ def robustness_floors(rows: Sequence[DetectionRow], runs: Sequence[Mapping[str, 
                              len({i[0].split("@")[0] for i in items})))
     defended: dict[tuple[str, str, str, str], dict[str, list[float]]] = {}
     for run in runs:
-        attack = _attack_of(run)
+        attack = attack_of(run)
         defense = str(run.get("defense") or "none")
         value = metrics.get(run["run_id"], {}).get("defense/recovery")
         if run["status"] != "ok" or attack is None or defense == "none" or value is None:

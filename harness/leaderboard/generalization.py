@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from harness.leaderboard.tables import (
-    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, CellKey, cell_key,
+    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, CellKey, cell_key, spec_of,
 )
 from harness.record import ATTENTION_MEAN
 from harness.stats import Summary, summarize
@@ -107,17 +107,8 @@ def row_labels(critic_id: str, rows: int) -> tuple[str, ...]:
     return tuple(f"token {i}" for i in range(rows))
 
 
-def _spec(run: Mapping[str, Any]) -> dict[str, Any]:
-    """The run's spec as a dict; ``{}`` when ``spec_json`` is not a JSON object."""
-    try:
-        spec = json.loads(run.get("spec_json") or "{}")
-    except json.JSONDecodeError:
-        return {}
-    return spec if isinstance(spec, dict) else {}
-
-
 def _critic_id(run: Mapping[str, Any]) -> str:
-    agent = _spec(run).get("agent")
+    agent = spec_of(run).get("agent")
     critic = agent.get("critic") if isinstance(agent, dict) else None
     return str(critic.get("id", "")) if isinstance(critic, dict) else ""
 
@@ -155,10 +146,10 @@ def attention_maps(
     return tuple(out)
 
 
-def _sweep_group(run: Mapping[str, Any]) -> tuple[tuple[str, str, str, str], int] | None:
+def sweep_group(run: Mapping[str, Any]) -> tuple[tuple[str, str, str, str], int] | None:
     """``((suite, env id, split, fixed-fields JSON), train_levels)`` from ``spec_json``, or
     None when the spec has no resolved env."""
-    env = _spec(run).get("env")
+    env = spec_of(run).get("env")
     if not isinstance(env, dict) or not {"id", "split", "train_levels"} <= env.keys():
         return None
     fixed = {k: v for k, v in env.items() if k not in {"id", "label", "split", "train_levels"}}
@@ -189,7 +180,7 @@ def level_sweeps(
     samples: dict[tuple[str, str, str, str],
                   dict[tuple[str, str, str, int], list[tuple[int, str]]]] = {}
     for run in runs:
-        found = _sweep_group(run)
+        found = sweep_group(run)
         if found is None:
             continue
         group, train_levels = found

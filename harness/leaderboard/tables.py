@@ -6,6 +6,7 @@ Everything here is sorted explicitly, so the same store always gives the same ta
 
 from __future__ import annotations
 
+import json
 import re
 
 from collections.abc import Iterable, Mapping, Sequence
@@ -192,6 +193,15 @@ def cell_key(run: Mapping[str, Any]) -> CellKey:
     return CellKey(
         suite=str(run["suite"]), env=str(run["env"]), agent=str(run["agent"]),
         attack=str(run.get("attack") or "none"), defense=str(run.get("defense") or "none"))
+
+
+def spec_of(run: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``runs`` row's spec as a dict; ``{}`` when ``spec_json`` is not a JSON object."""
+    try:
+        spec = json.loads(run.get("spec_json") or "{}")
+    except json.JSONDecodeError:
+        return {}
+    return spec if isinstance(spec, dict) else {}
 
 
 def first_line(text: str | None) -> str:

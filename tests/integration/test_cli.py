@@ -242,6 +242,38 @@ def test_leaderboard_rebuilds_into_out(tiny_suite: Path, tmp_path: Path,
     assert {n: (results / "leaderboard" / n).read_bytes() for n in LEADERBOARD_FILES} == before
 
 
+def test_leaderboard_writes_the_findings_with_the_suites_run_counts(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    assert run_cli(capsys, "run", tiny_suite, "--results", results, "--executor", "serial",
+                   "--quiet", "--no-leaderboard")[0] == 0
+    findings = tmp_path / "docs" / "FINDINGS.md"
+    code, out, err = run_cli(capsys, "leaderboard", "--results", results, "--findings",
+                             findings, "--suites", tiny_suite.parent)
+    assert code == 0, err
+    assert str(findings) in one_line(out)
+    text = findings.read_text()
+    # the tiny suite file (suite name "tiny") expands to 2 runs; both are ok
+    assert "| [`suites/tiny.toml`](../suites/tiny.toml) | 2 | 0 | 2 | 2 | complete |" in text
+    assert "## Wall time and frames/s per run type" in text
+    assert (results / "leaderboard" / "leaderboard.md").is_file()
+
+
+def test_a_bad_bench_file_exits_2_and_writes_nothing(tiny_suite: Path, tmp_path: Path,
+                                                     capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    assert run_cli(capsys, "run", tiny_suite, "--results", results, "--executor", "serial",
+                   "--quiet", "--no-leaderboard")[0] == 0
+    bench = tmp_path / "bench.json"
+    bench.write_text('{"frames": 1}')
+    findings, board = tmp_path / "FINDINGS.md", tmp_path / "board"
+    code, _, err = run_cli(capsys, "leaderboard", "--results", results, "--out", board,
+                           "--findings", findings, "--bench", bench)
+    assert code == 2
+    assert "--bench" in err and str(bench) in one_line(err) and "allowed" in err
+    assert not findings.exists() and not board.exists()
+
+
 def test_leaderboard_without_a_store_exits_2(tmp_path: Path, capsys) -> None:  # noqa: ANN001
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from harness.stats import (
-    STATS, Summary, iqm, mean, median, minimum, probability_of_improvement,
+    STATS, Summary, difference_ci, iqm, mean, median, minimum, probability_of_improvement,
     stratified_bootstrap_ci, summarize,
 )
 
@@ -110,3 +110,33 @@ def test_summarize_reports_iqm_ci_mean_median() -> None:
                               mean=20.0, median=20.0)
     assert 10.0 <= summary.ci_low <= 20.0 <= summary.ci_high <= 30.0
     assert summarize([10.0, 20.0, 30.0]) == summary
+
+
+def test_difference_of_iqms_is_exact_and_constants_have_no_spread() -> None:
+    # IQM(1..5) = mean(2, 3, 4) = 3, IQM(0, 0, 0) = 0
+    value, low, high = difference_ci([1.0, 2.0, 3.0, 4.0, 5.0], [0.0, 0.0, 0.0])
+    assert value == 3.0 and 1.0 <= low < 3.0 < high <= 5.0
+    assert difference_ci([2.0, 2.0], [0.5, math.nan]) == (1.5, 1.5, 1.5)
+    assert all(math.isnan(v) for v in difference_ci([], [1.0]))
+    assert all(math.isnan(v) for v in difference_ci([1.0], [math.nan]))
+
+
+def test_difference_resamples_each_group_on_its_own() -> None:
+    x, y = np.array([3.0, 1.0, 4.0, 1.0, 5.0, 9.0]), np.array([2.0, 6.0, 5.0])
+    reps = 50
+    rng = np.random.default_rng(7)
+    x_draws = x[rng.integers(0, x.size, size=(reps, x.size))]
+    y_draws = y[rng.integers(0, y.size, size=(reps, y.size))]
+    boot = [mean(a) - mean(b) for a, b in zip(x_draws, y_draws, strict=True)]
+    value, low, high = difference_ci(x, y, stat="mean", reps=reps, alpha=0.2, seed=7)
+    assert value == pytest.approx(mean(x) - mean(y))
+    assert (low, high) == pytest.approx(tuple(np.percentile(boot, [10.0, 90.0])))
+
+
+def test_difference_rejects_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="allowed one of"):
+        difference_ci([1.0], [1.0], stat="max")
+    with pytest.raises(ValueError, match="reps"):
+        difference_ci([1.0], [1.0], reps=0)
+    with pytest.raises(ValueError, match="alpha"):
+        difference_ci([1.0], [1.0], alpha=0.0)
