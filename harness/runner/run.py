@@ -84,6 +84,9 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
     except DivergedError as exc:
         status, error = "diverged", str(exc)
     except Exception as exc:  # noqa: BLE001 - a crash in one run must not lose the others
+        interrupt = interrupt_behind(exc)
+        if interrupt is not None:
+            raise interrupt from None   # a Ctrl-C or SIGTERM stops the run, it did not fail
         status = "failed"
         error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
         log.warning("run %s failed: %s", spec.describe(), exc)
@@ -93,6 +96,24 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         spec_json=spec.canonical_json(), status=status, error=error, started_at=started,
         finished_at=_now(), provenance=provenance(checkpointer), metrics=metrics, curves=curves,
         arrays=arrays)
+
+
+def interrupt_behind(exc: BaseException) -> BaseException | None:
+    """The ``KeyboardInterrupt`` or ``SystemExit`` that ``exc`` replaced while it unwound, or
+    None. tensordict 0.15's context managers (``with td.unlock_():``, ``with
+    params.to_module(m):``, which TorchRL's losses use) turn a ``KeyboardInterrupt`` or
+    ``SystemExit`` raised inside them into a ``RuntimeError`` ("Converting a tensordict to
+    boolean value is not permitted"; an ``Exception`` passes through), so a Ctrl-C, or the
+    SIGTERM a worker gets when the driver stops, would otherwise read as a failed run
+    (``tests/integration/test_runner.py``)."""
+    seen: set[int] = set()
+    cause = exc.__context__
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, (KeyboardInterrupt, SystemExit)):
+            return cause
+        seen.add(id(cause))
+        cause = cause.__context__
+    return None
 
 
 def provenance(checkpointer: Checkpointer | None = None) -> dict[str, object]:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from harness.agents import DQNAgent
 from harness.agents.dqn import DirectDQNLoss
@@ -186,3 +187,31 @@ def test_the_process_executor_gives_the_serial_metrics(specs: list[RunSpec],
             serial_metrics
         assert process_store.curves() == serial_curves
     assert {r.run_id for r in serial.records} == {r.run_id for r in pooled.records}
+
+
+@pytest.mark.parametrize("interrupt", [KeyboardInterrupt, SystemExit])
+def test_an_interrupt_inside_a_tensordict_context_stops_the_run(
+        specs: list[RunSpec], monkeypatch: pytest.MonkeyPatch,
+        interrupt: type[BaseException]) -> None:
+    # tensordict's context managers (TorchRL's losses use them) replace a KeyboardInterrupt
+    # or SystemExit raised inside them with "Converting a tensordict to boolean value is not
+    # permitted"; a Ctrl-C or the driver's SIGTERM there must still stop the run, not record
+    # it failed
+    def update(self: DQNAgent) -> float:
+        with TensorDict({}, []).lock_():
+            raise interrupt()
+
+    monkeypatch.setattr(DQNAgent, "update", update)
+    with pytest.raises(interrupt):
+        run_one(specs[0])
+
+
+def test_a_crash_inside_a_tensordict_context_is_a_failed_run(
+        specs: list[RunSpec], monkeypatch: pytest.MonkeyPatch) -> None:
+    def update(self: DQNAgent) -> float:
+        with TensorDict({}, []).lock_():
+            raise ValueError("boom")
+
+    monkeypatch.setattr(DQNAgent, "update", update)
+    record = run_one(specs[0])
+    assert record.status == "failed" and record.error.startswith("ValueError: boom")
