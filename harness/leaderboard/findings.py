@@ -474,9 +474,10 @@ class _Findings:
             return []
         return ["## Wall time and frames/s per run type", "",
                 "Over every ok run of each suite and agent (all its envs, attacks and "
-                "defenses): IQM [95% CI]. `cost/wall_s` is the whole run (training, "
-                "evaluation, scans); `cost/frames_per_s` counts training frames over "
-                "`cost/train_s`. Runs shared the machine's cores with the other worker.", "",
+                "defenses): IQM [95% CI]. `cost/wall_s` is the whole run (build, training, "
+                "evaluation, scans; of a resumed run, its last segment), `cost/train_s` the "
+                "training loop of every segment, `cost/frames_per_s` the training frames over "
+                "`cost/train_s`. Runs share the machine with the suite's other workers.", "",
                 *_table(["suite", "agent", "runs", "frames", "cost/wall_s", "cost/train_s",
                          "cost/frames_per_s"], rows)]
 
