@@ -44,6 +44,9 @@ MIN_SEEDS = 5
 """Seeds an estimate needs before the findings treat it as published (fewer are marked)."""
 BASELINE_CRITICS = frozenset({"", "mlp"})
 """Critic ids of a baseline agent (with no regularizer): the cell others are compared with."""
+PUBLISHED_REGULARIZERS = frozenset({"l2", "weight_decay", "dropout", "augmentation"})
+"""Regularizers whose effect on the gap the cited papers measured; only agents made of these
+enter the regularizer verdict (the table lists every regularized agent)."""
 ATTENTION_CRITICS = frozenset({"ego_attention", "token_attention"})
 BACKDOOR_FAMILIES = frozenset({"state_trigger"})
 BACKDOOR_ASR = 0.9
@@ -296,9 +299,11 @@ class _Findings:
             rows.append([cell.key.suite, cell.key.env, cell.key.agent, " + ".join(regularizers),
                          _estimate(cell.values(self.metrics, "gap")), gap.text(), test.text(),
                          verdict])
+            if not set(regularizers) <= PUBLISHED_REGULARIZERS:
+                continue
             self.claim(
-                "Cobbe et al. 2019 (CoinRun), Farebrother et al. 2018: regularization (L2, "
-                "dropout, augmentation, normalization) narrows the gap",
+                "Cobbe et al. 2019 (CoinRun), Farebrother et al. 2018: L2 and dropout (and, in "
+                "CoinRun, data augmentation) narrow the gap",
                 f"{cell.key.suite} / {cell.key.env}, {cell.key.agent} − {baseline.key.agent}: "
                 f"Δgap {gap.text()}", _verdict(-gap.direction))
         if not rows:

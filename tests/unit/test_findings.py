@@ -65,10 +65,18 @@ def test_the_gap_shrinking_with_more_levels_agrees_with_procgen() -> None:
 
 def test_a_regularizer_with_the_baselines_gap_cannot_tell() -> None:
     runs, metrics = _generalization()
-    regularizer = _section(render_findings(runs, metrics), "### Each regularizer")
+    for seed in SEEDS:   # a regularizer the cited papers did not measure: table, no verdict
+        run = _run("gen", "fam[train_levels=4]", "dqn-reset", seed, regularizers=("reset",))
+        runs.append(run)
+        metrics[run["run_id"]] = {"gap": 1.0, "return/test": 100.0}
+    text = render_findings(runs, metrics)
+    regularizer = _section(text, "### Each regularizer")
     row = next(line for line in regularizer.splitlines()
                if "fam[train_levels=4] | dqn-l2 |" in line)
     assert "| l2 | 12 [" in row and "| 0 [" in row and row.endswith("| no clear change |")
+    assert "| dqn-reset | reset | 1 [1, 1] | -11 [" in regularizer
+    assert "narrow the gap.** agrees: 0, contradicts: 0, cannot tell: 2." in text
+    assert "dqn-reset − dqn" not in _section(text, "## Against the literature")
 
 
 def test_estimates_over_fewer_than_five_seeds_are_marked() -> None:
