@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 from rich.console import Console
 
 if TYPE_CHECKING:
+    from harness.leaderboard import Leaderboard
     from harness.store import Store
     from harness.suite import RunSpec
 
@@ -322,6 +323,7 @@ def _cmd_run(args: argparse.Namespace, out: Console, err: Console) -> int:
 
 
 def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> int:
+    from harness.leaderboard import build_leaderboard
     from harness.store import Store, StoreError
 
     try:
@@ -330,12 +332,14 @@ def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> in
         err.print(f"error: --results: {exc}", markup=False)
         return EXIT_CONFIG
     with store:
+        board = build_leaderboard(store)
         findings = None
         if args.findings is not None:
-            findings = _findings_text(store, args.suites, args.bench, err)
+            findings = _findings_text(store, board, args.suites, args.bench, err)
             if findings is None:
                 return EXIT_CONFIG
-        written = _write_leaderboard(store, args.out or args.results / "leaderboard", out, err)
+        written = _write_leaderboard(store, args.out or args.results / "leaderboard", out, err,
+                                     board)
         if written and findings is not None:
             try:
                 args.findings.parent.mkdir(parents=True, exist_ok=True)
@@ -348,10 +352,10 @@ def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> in
     return EXIT_OK if written else EXIT_CONFIG
 
 
-def _findings_text(store: Store, suites_dir: Path, bench_files: Sequence[Path],
-                   err: Console) -> str | None:
-    """The findings of ``store``; None (with a message) when a suite file of a stored suite
-    or a bench file cannot be read."""
+def _findings_text(store: Store, board: Leaderboard, suites_dir: Path,
+                   bench_files: Sequence[Path], err: Console) -> str | None:
+    """The findings of ``store`` (``board`` is its leaderboard); None (with a message) when a
+    suite file of a stored suite or a bench file cannot be read."""
     from harness.errors import ConfigError
     from harness.leaderboard.findings import BenchFileError, load_bench, render_findings
     from harness.suite import expand, load_suite
@@ -375,16 +379,16 @@ def _findings_text(store: Store, suites_dir: Path, bench_files: Sequence[Path],
             err.print(f"error: --bench: {exc}", markup=False)
             return None
         bench[kind] = data
-    return render_findings(runs, store.metrics(), expected=expected, bench=bench)
+    return render_findings(runs, store.metrics(), expected=expected, bench=bench, board=board)
 
 
 def _write_leaderboard(store, out_dir: Path, out: Console,  # noqa: ANN001
-                       err: Console) -> bool:
+                       err: Console, board: Leaderboard | None = None) -> bool:
     """Write the leaderboard files; False (with a message) when ``out_dir`` is not writable."""
     from harness.leaderboard import write_leaderboard
 
     try:
-        paths = write_leaderboard(store, out_dir)
+        paths = write_leaderboard(store, out_dir, board)
     except OSError as exc:
         err.print(f"error: {out_dir}: cannot write the leaderboard ({exc})", markup=False)
         return False

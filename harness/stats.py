@@ -138,6 +138,12 @@ def _check_bootstrap(reps: int, alpha: float) -> None:
         raise ValueError(f"alpha: given {alpha}; allowed a number strictly between 0 and 1")
 
 
+def _percentile_interval(boot: np.ndarray, alpha: float) -> tuple[float, float]:
+    """The central ``1 - alpha`` percentile interval of bootstrap statistics ``[reps]``."""
+    low, high = np.percentile(boot, [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)])
+    return float(low), float(high)
+
+
 def stratified_bootstrap_ci(
     scores: ArrayLike,
     stat: str = "iqm",
@@ -176,9 +182,7 @@ def stratified_bootstrap_ci(
     resampled = np.concatenate(
         [column[rng.integers(0, column.size, size=(reps, column.size))] for column in columns],
         axis=1)                                                    # [reps, total finite runs]
-    boot = kernel(resampled)                                       # [reps]
-    low, high = np.percentile(boot, [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)])
-    return float(low), float(high)
+    return _percentile_interval(kernel(resampled), alpha)          # kernel: [reps]
 
 
 def difference_ci(
@@ -219,10 +223,8 @@ def difference_ci(
     rng = np.random.default_rng(seed)
     x_boot = kernel(xs[rng.integers(0, xs.size, size=(reps, xs.size))])
     y_boot = kernel(ys[rng.integers(0, ys.size, size=(reps, ys.size))])
-    low, high = np.percentile(x_boot - y_boot,
-                              [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)])
-    difference = _apply(kernel, xs) - _apply(kernel, ys)
-    return float(difference), float(low), float(high)
+    low, high = _percentile_interval(x_boot - y_boot, alpha)
+    return _apply(kernel, xs) - _apply(kernel, ys), low, high
 
 
 def probability_of_improvement(x: ArrayLike, y: ArrayLike) -> float:

@@ -53,17 +53,19 @@ def build_leaderboard(store: Store) -> Leaderboard:
                        floors=robustness_floors(detection, runs, metrics))
 
 
-def write_leaderboard(store: Store, out_dir: Path) -> list[Path]:
+def write_leaderboard(store: Store, out_dir: Path,
+                      board: Leaderboard | None = None) -> list[Path]:
     """Write ``leaderboard.md``, ``leaderboard.csv`` and ``index.html`` into ``out_dir``.
 
     Args:
         store: the results store to read.
         out_dir: the output folder, created when missing; existing files are replaced.
+        board: ``build_leaderboard(store)`` when the caller built it already.
 
     Returns:
         The paths written, in the order Markdown, CSV, HTML.
     """
-    board = build_leaderboard(store)
+    board = build_leaderboard(store) if board is None else board
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     outputs = [(out_dir / MARKDOWN_FILENAME, render_markdown(board)),

@@ -35,9 +35,11 @@ from harness.leaderboard.detection import (
     DetectionRow, Floor, attack_of, detection_rows, robustness_floors,
 )
 from harness.leaderboard.generalization import sweep_group
-from harness.leaderboard.render import MISSING, format_estimate, format_number
-from harness.leaderboard.tables import CellKey, cell_key, spec_of
-from harness.stats import Summary, difference_ci, summarize
+from harness.leaderboard.render import (
+    MISSING, format_estimate, format_number, md_table, md_text,
+)
+from harness.leaderboard.tables import CellKey, Leaderboard, agent_of, cell_key, spec_of
+from harness.stats import Summary, difference_ci, iqm, median, summarize
 
 FINDINGS_FILENAME = "FINDINGS.md"
 MIN_SEEDS = 5
@@ -63,6 +65,14 @@ class _Cell:
 
     key: CellKey
     runs: tuple[Mapping[str, Any], ...]
+    agent_id: str
+    critic: str
+    regularizers: tuple[str, ...]
+
+    @property
+    def baseline(self) -> bool:
+        """No regularizer and a baseline critic: the cell others are compared with."""
+        return self.critic in BASELINE_CRITICS and not self.regularizers
 
     def values(self, metrics: Mapping[str, Mapping[str, float]], name: str) -> np.ndarray:
         """``name`` of each run [n] (NaN where a run lacks it)."""
@@ -72,6 +82,12 @@ class _Cell:
     @property
     def first(self) -> Mapping[str, Any]:
         return self.runs[0]
+
+    @property
+    def baseline_key(self) -> tuple[str, ...]:
+        """What a cell shares with its baseline: suite, env, attack, defense, agent id."""
+        k = self.key
+        return k.suite, k.env, k.attack, k.defense, self.agent_id
 
 
 @dataclass(frozen=True)
@@ -122,46 +138,19 @@ def _estimate(values: np.ndarray) -> str:
     return _summary_text(summarize(values))
 
 
-def _agent_of(run: Mapping[str, Any]) -> tuple[str, str, tuple[str, ...]]:
-    """(agent id, critic id, regularizer ids) of a run's spec; empty strings when absent."""
-    agent = spec_of(run).get("agent")
-    if not isinstance(agent, dict):
-        return "", "", ()
-    critic = agent.get("critic")
-    critic_id = str(critic.get("id", "")) if isinstance(critic, dict) else ""
-    regularizers = tuple(str(r.get("id", "")) for r in agent.get("regularizers") or ()
-                         if isinstance(r, dict))
-    return str(agent.get("id", "")), critic_id, regularizers
-
-
-def _is_baseline(run: Mapping[str, Any]) -> bool:
-    _, critic, regularizers = _agent_of(run)
-    return critic in BASELINE_CRITICS and not regularizers
-
-
 def _cells(runs: Sequence[Mapping[str, Any]]) -> list[_Cell]:
     """Every cell with an ok run, in row order."""
     ok = sorted((run for run in runs if run["status"] == "ok"),
                 key=lambda r: (cell_key(r).order, int(r["seed"]), str(r["run_id"])))
-    return [_Cell(key, tuple(group)) for key, group in
-            groupby(ok, key=cell_key)]
+    cells = []
+    for key, group in groupby(ok, key=cell_key):
+        members = tuple(group)
+        cells.append(_Cell(key, members, *agent_of(members[0])))
+    return cells
 
 
 def _clean(cell: _Cell) -> bool:
     return cell.key.attack == "none" and cell.key.defense == "none"
-
-
-def _baseline_of(cell: _Cell, cells: Sequence[_Cell]) -> _Cell | None:
-    """The baseline cell (same suite, env, agent id, attack and defense; no regularizer, an
-    MLP critic) that ``cell`` is compared with; None when there is none or it is ``cell``."""
-    agent_id = _agent_of(cell.first)[0]
-    for other in cells:
-        k = other.key
-        if ((k.suite, k.env, k.attack, k.defense) == (cell.key.suite, cell.key.env,
-                                                      cell.key.attack, cell.key.defense)
-                and _is_baseline(other.first) and _agent_of(other.first)[0] == agent_id):
-            return None if other.key == cell.key else other
-    return None
 
 
 def _floor_rows(floors: Sequence[Floor], metric: str) -> list[list[str]]:
@@ -170,9 +159,8 @@ def _floor_rows(floors: Sequence[Floor], metric: str) -> list[list[str]]:
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    def row(values: Sequence[str]) -> str:
-        return "| " + " | ".join(v.replace("|", "\\|") for v in values) + " |"
-    return [row(header), row(["---"] * len(header)), *(row(r) for r in rows), ""]
+    """The leaderboard's Markdown table, every cell made safe (labels come from suites)."""
+    return [*md_table(header, [[md_text(v) for v in row] for row in rows]), ""]
 
 
 def _suite_link(suite: str) -> str:
@@ -194,8 +182,20 @@ class _Findings:
         self.runs = runs
         self.metrics = metrics
         self.cells = _cells(runs)
+        self.by_key = {cell.key: cell for cell in self.cells}
+        # the first baseline cell (row order) of each suite, env, attack, defense, agent id
+        self.baselines: dict[tuple[str, ...], _Cell] = {}
+        for cell in self.cells:
+            if cell.baseline:
+                self.baselines.setdefault(cell.baseline_key, cell)
         # published statement -> [(measured, verdict)], in the order the sections find them
         self.claims: dict[str, list[tuple[str, str]]] = {}
+
+    def baseline_of(self, cell: _Cell) -> _Cell | None:
+        """The baseline cell ``cell`` is compared with; None when there is none or it is
+        ``cell`` itself."""
+        baseline = self.baselines.get(cell.baseline_key)
+        return None if baseline is cell else baseline
 
     def _delta(self, a: _Cell, b: _Cell, name: str) -> _Difference:
         """IQM of ``name`` over ``a``'s seeds − over ``b``'s, with its bootstrap CI."""
@@ -245,7 +245,7 @@ class _Findings:
         rows = [[c.key.suite, c.key.env, c.key.agent, str(len(c.runs)),
                  *(_estimate(c.values(self.metrics, m)) for m in
                    ("return/train", "return/test", "gap", "gap/normalized"))]
-                for c in clean if _is_baseline(c.first)]
+                for c in clean if c.baseline]
         out += _table(["suite", "env", "agent", "seeds", "return/train", "return/test", "gap",
                        "gap/normalized"], rows)
         out += self._levels(clean)
@@ -271,7 +271,7 @@ class _Findings:
                              for n in levels)
             rows.append([group[0], f"{group[1]} {group[2]}", agent, gaps,
                          f"{levels[0]} → {levels[-1]}", diff.text(), verdict])
-            if _is_baseline(fewest.first):
+            if fewest.baseline:
                 self.claim(
                     "Cobbe et al. 2019/2020 (CoinRun, Procgen): the gap shrinks as the number "
                     "of training levels grows",
@@ -288,8 +288,8 @@ class _Findings:
     def _regularizers(self, clean: Sequence[_Cell]) -> list[str]:
         rows = []
         for cell in clean:
-            baseline = _baseline_of(cell, self.cells)
-            regularizers = _agent_of(cell.first)[2]
+            baseline = self.baseline_of(cell)
+            regularizers = cell.regularizers
             if baseline is None or not regularizers:
                 continue
             gap = self._delta(cell, baseline, "gap")
@@ -320,16 +320,14 @@ class _Findings:
     def attention(self) -> list[str]:
         rows, suites = [], []
         for cell in self.cells:
-            _, critic, regularizers = _agent_of(cell.first)
-            baseline = _baseline_of(cell, self.cells)
-            if (critic not in ATTENTION_CRITICS or regularizers or baseline is None
+            baseline = self.baseline_of(cell)
+            if (cell.critic not in ATTENTION_CRITICS or cell.regularizers or baseline is None
                     or cell.key.defense != "none"):
                 continue
             diffs = [self._delta(cell, baseline, m) for m in ("return/test", "return/train", "gap")]
-            params = [format_number(float(np.nanmedian(c.values(self.metrics,
-                                                                 "critic/parameters"))))
-                      if np.isfinite(c.values(self.metrics, "critic/parameters")).any()
-                      else MISSING for c in (cell, baseline)]
+            # format_number prints a NaN median (no run recorded the count) as MISSING
+            params = [format_number(median(c.values(self.metrics, "critic/parameters")))
+                      for c in (cell, baseline)]
             verdict = {1: "attention better", -1: "MLP better",
                        0: "no clear difference"}[diffs[0].direction]
             rows.append([cell.key.suite, cell.key.env, cell.key.attack,
@@ -339,7 +337,7 @@ class _Findings:
                          _estimate(baseline.values(self.metrics, "return/test")),
                          *(d.text() for d in diffs), verdict])
             suites.append(cell.key.suite)
-            if critic == "ego_attention" and cell.key.attack == "none":
+            if cell.critic == "ego_attention" and cell.key.attack == "none":
                 self.claim(
                     "Leurent & Mercat 2019: ego-attention beats a comparable MLP "
                     "(intersection-v0, one training distribution)",
@@ -427,12 +425,12 @@ class _Findings:
         for cell in self.cells:
             if cell.key.defense == "none":
                 continue
-            undefended = next((c for c in self.cells if c.key == CellKey(
-                cell.key.suite, cell.key.env, cell.key.agent, cell.key.attack, "none")), None)
+            undefended = self.by_key.get(CellKey(cell.key.suite, cell.key.env, cell.key.agent,
+                                                 cell.key.attack, "none"))
             wall = MISSING
             if undefended is not None:
-                ratio = (summarize(cell.values(self.metrics, "cost/wall_s")).value
-                         / summarize(undefended.values(self.metrics, "cost/wall_s")).value)
+                ratio = (iqm(cell.values(self.metrics, "cost/wall_s"))
+                         / iqm(undefended.values(self.metrics, "cost/wall_s")))
                 wall = f"{ratio:.2f}×" if math.isfinite(ratio) else MISSING
             values = [cell.values(self.metrics, m) for m in
                       ("defense/recovery", "defense/cpr", "defense/tpr", "defense/fpr",
@@ -570,7 +568,8 @@ def _bench_sections(bench: Mapping[str, Mapping[str, Any]]) -> list[str]:
 def render_findings(runs: Sequence[Mapping[str, Any]],
                     metrics: Mapping[str, Mapping[str, float]], *,
                     expected: Mapping[str, int] | None = None,
-                    bench: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+                    bench: Mapping[str, Mapping[str, Any]] | None = None,
+                    board: Leaderboard | None = None) -> str:
     """``FINDINGS.md`` of a store (see the module docstring).
 
     Args:
@@ -579,13 +578,18 @@ def render_findings(runs: Sequence[Mapping[str, Any]],
         expected: suite name → the run count of its suite file, for the coverage table.
         bench: ``"throughput"`` and ``"highway_throughput"`` → the JSON that
             ``bench/throughput.py --json`` and ``bench/highway_throughput.py --json`` wrote.
+        board: the leaderboard of the same store, when already built: its detection rows and
+            robustness floors are used instead of computing them again.
 
     Returns:
         The Markdown text.
     """
     findings = _Findings(runs, metrics)
-    detection = detection_rows(runs, metrics)
-    floors = robustness_floors(detection, runs, metrics)
+    if board is None:
+        detection = detection_rows(runs, metrics)
+        floors = robustness_floors(detection, runs, metrics)
+    else:
+        detection, floors = board.detection, board.floors
     body = [*findings.coverage(expected or {}), *findings.generalization(),
             *findings.attention(), *findings.attacks(), *findings.detectors(detection, floors),
             *findings.defenses(floors), *findings.costs(), *_bench_sections(bench or {})]

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from harness.leaderboard.tables import (
-    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, CellKey, cell_key, spec_of,
+    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, CellKey, agent_of, cell_key, spec_of,
 )
 from harness.record import ATTENTION_MEAN
 from harness.stats import Summary, summarize
@@ -107,12 +107,6 @@ def row_labels(critic_id: str, rows: int) -> tuple[str, ...]:
     return tuple(f"token {i}" for i in range(rows))
 
 
-def _critic_id(run: Mapping[str, Any]) -> str:
-    agent = spec_of(run).get("agent")
-    critic = agent.get("critic") if isinstance(agent, dict) else None
-    return str(critic.get("id", "")) if isinstance(critic, dict) else ""
-
-
 def attention_maps(
     runs: Sequence[Mapping[str, Any]], arrays: Mapping[str, Mapping[str, np.ndarray]],
     name: str = ATTENTION_MEAN,
@@ -142,7 +136,7 @@ def attention_maps(
         out.append(AttentionMap(
             key=key, name=name,
             values=tuple(tuple(float(v) for v in head) for head in mean),
-            row_labels=row_labels(_critic_id(members[0]), shape[1]), runs=int(stack.shape[0])))
+            row_labels=row_labels(agent_of(members[0])[1], shape[1]), runs=int(stack.shape[0])))
     return tuple(out)
 
 

@@ -88,7 +88,7 @@ def _error_text(error: str) -> str:
 
 # -- Markdown -------------------------------------------------------------------------------
 
-def _md_text(value: str) -> str:
+def md_text(value: str) -> str:
     """Text safe inside a Markdown table cell: HTML entities for ``<>&``, escaped pipes."""
     return html.escape(" ".join(value.split()), quote=False).replace("|", "\\|")
 
@@ -97,13 +97,13 @@ def _md_row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
-    return [_md_row([_md_text(h) for h in header]), _md_row(["---"] * len(header)),
+def md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    return [_md_row([md_text(h) for h in header]), _md_row(["---"] * len(header)),
             *(_md_row(row) for row in rows)]
 
 
 def _md_key(cell: Cell) -> list[str]:
-    return [_md_text(cell.key.agent), _md_text(cell.key.attack), _md_text(cell.key.defense)]
+    return [md_text(cell.key.agent), md_text(cell.key.attack), md_text(cell.key.defense)]
 
 
 def _md_section(section: Section) -> list[str]:
@@ -112,14 +112,14 @@ def _md_section(section: Section) -> list[str]:
     rows = [[*_md_key(cell), f"{cell.runs_ok}/{cell.runs_total}",
              *(format_estimate(cell.metric(name)) for name in names)]
             for cell in section.cells]
-    lines = [f"## {_md_text(_section_title(section))}", "",
-             *_md_table(["agent", "attack", "defense", "runs", *names], rows)]
+    lines = [f"## {md_text(_section_title(section))}", "",
+             *md_table(["agent", "attack", "defense", "runs", *names], rows)]
     lines += _md_security(section)
     failed = [(cell, run) for cell in section.cells for run in cell.failed]
     if failed:
         lines += ["", "**Failed runs**", ""]
-        lines += [f"- {_md_text(cell.key.label)}, seed {run.seed}: **{_md_text(run.status)}**: "
-                  f"{_md_text(_error_text(run.error))}" for cell, run in failed]
+        lines += [f"- {md_text(cell.key.label)}, seed {run.seed}: **{md_text(run.status)}**: "
+                  f"{md_text(_error_text(run.error))}" for cell, run in failed]
     return lines + [""]
 
 
@@ -132,18 +132,18 @@ def _md_security(section: Section) -> list[str]:
              *(format_estimate(cell.metric(name)) for name in names)]
             for cell in section.attacked_cells]
     return ["", "**Security** (against the matched clean run of each seed)", "",
-            *_md_table(["agent", "attack", "defense", "runs", *names], rows)]
+            *md_table(["agent", "attack", "defense", "runs", *names], rows)]
 
 
 def _md_all_metrics(section: Section) -> list[str]:
     """Every metric of every cell of one (suite, env), one row per cell and metric."""
-    rows = [[*_md_key(cell), _md_text(name), str(summary.n), format_estimate(summary),
+    rows = [[*_md_key(cell), md_text(name), str(summary.n), format_estimate(summary),
              format_number(summary.mean), format_number(summary.median)]
             for cell in section.cells for name, summary in cell.metrics]
     if not rows:
-        return [f"### {_md_text(_section_title(section))}", "", "No metrics recorded.", ""]
-    return [f"### {_md_text(_section_title(section))}", "",
-            *_md_table(["agent", "attack", "defense", "metric", "n", ESTIMATE_HEADER, "mean",
+        return [f"### {md_text(_section_title(section))}", "", "No metrics recorded.", ""]
+    return [f"### {md_text(_section_title(section))}", "",
+            *md_table(["agent", "attack", "defense", "metric", "n", ESTIMATE_HEADER, "mean",
                        "median"], rows), ""]
 
 
@@ -153,15 +153,15 @@ def _md_attention(index: int, maps: Sequence[AttentionMap]) -> list[str]:
     if not maps:
         return []
     heads = max(len(m.values) for m in maps)
-    rows = [[_md_text(m.key.agent), _md_text(m.key.attack), _md_text(m.key.defense),
-             str(m.runs), _md_text(label),
+    rows = [[md_text(m.key.agent), md_text(m.key.attack), md_text(m.key.defense),
+             str(m.runs), md_text(label),
              *(format_number(m.values[h][r]) if h < len(m.values) else ""
                for h in range(heads))]
             for m in maps for r, label in enumerate(m.row_labels)]
-    return [f"**Attention** (`{_md_text(maps[0].name)}`, mean over the ok seeds of the final "
+    return [f"**Attention** (`{md_text(maps[0].name)}`, mean over the ok seeds of the final "
             f"greedy policy's weights on probe states of the test levels): heatmaps in "
             f"index.html, `#{_html_section_id(index)}`.", "",
-            *_md_table(["agent", "attack", "defense", "seeds", "row",
+            *md_table(["agent", "attack", "defense", "seeds", "row",
                         *(f"head {h}" for h in range(heads))], rows), ""]
 
 
@@ -179,16 +179,16 @@ def _md_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
     """The metric-versus-train_levels tables, when some env sweeps ``train_levels``."""
     if not sweeps:
         return []
-    lines = [f"## {_md_text(LEVELS_TITLE)}", "",
+    lines = [f"## {md_text(LEVELS_TITLE)}", "",
              f"{ESTIMATE_HEADER} over the ok seeds at each number of training levels; plots "
              f"in index.html, `#{LEVELS_ID}`.", ""]
     for sweep in sweeps:
-        rows = [[_md_text(line.agent), _md_text(line.attack), _md_text(line.defense),
+        rows = [[md_text(line.agent), md_text(line.attack), md_text(line.defense),
                  *(format_estimate(s) for s in summaries)]
                 for line, summaries in _sweep_cells(sweep)]
-        lines += [f"### {_md_text(sweep.title)}: {_md_text(sweep.metric)}", "",
-                  f"Fixed env fields: `{_md_text(sweep.fixed)}`", "",
-                  *_md_table(_sweep_header(sweep), rows), ""]
+        lines += [f"### {md_text(sweep.title)}: {md_text(sweep.metric)}", "",
+                  f"Fixed env fields: `{md_text(sweep.fixed)}`", "",
+                  *md_table(_sweep_header(sweep), rows), ""]
     return lines
 
 
@@ -206,14 +206,14 @@ def _md_detection(board: Leaderboard) -> list[str]:
     """The detection table and the robustness floors, when any run had detectors."""
     if not board.detection:
         return []
-    rows = [[*(_md_text(v) for v in _detection_key_cells(row)),
+    rows = [[*(md_text(v) for v in _detection_key_cells(row)),
              *(format_estimate(row.metric(c)) for c in DETECTION_COLUMNS)]
             for row in board.detection]
-    lines = [f"## {DETECTION_TITLE}", "", _md_text(DETECTION_NOTE), "",
-             *_md_table([*DETECTION_KEY_HEADER, *DETECTION_COLUMNS], rows), ""]
+    lines = [f"## {DETECTION_TITLE}", "", md_text(DETECTION_NOTE), "",
+             *md_table([*DETECTION_KEY_HEADER, *DETECTION_COLUMNS], rows), ""]
     if board.floors:
         lines += ["### Robustness floors", "",
-                  *_md_table(FLOOR_HEADER, [[_md_text(v) for v in _floor_cells(f)]
+                  *md_table(FLOOR_HEADER, [[md_text(v) for v in _floor_cells(f)]
                                             for f in board.floors]), ""]
     return lines
 

@@ -204,6 +204,18 @@ def spec_of(run: Mapping[str, Any]) -> dict[str, Any]:
     return spec if isinstance(spec, dict) else {}
 
 
+def agent_of(run: Mapping[str, Any]) -> tuple[str, str, tuple[str, ...]]:
+    """(agent id, critic id, regularizer ids) of a ``runs`` row's spec; empty when absent."""
+    agent = spec_of(run).get("agent")
+    if not isinstance(agent, dict):
+        return "", "", ()
+    critic = agent.get("critic")
+    critic_id = str(critic.get("id", "")) if isinstance(critic, dict) else ""
+    regularizers = tuple(str(r.get("id", "")) for r in agent.get("regularizers") or ()
+                         if isinstance(r, dict))
+    return str(agent.get("id", "")), critic_id, regularizers
+
+
 def first_line(text: str | None) -> str:
     """The first non-empty line of an error text, stripped; empty when there is none."""
     for line in (text or "").splitlines():

@@ -106,14 +106,10 @@ def interrupt_behind(exc: BaseException) -> BaseException | None:
     boolean value is not permitted"; an ``Exception`` passes through), so a Ctrl-C, or the
     SIGTERM a worker gets when the driver stops, would otherwise read as a failed run
     (``tests/integration/test_runner.py``)."""
-    seen: set[int] = set()
-    cause = exc.__context__
-    while cause is not None and id(cause) not in seen:
-        if isinstance(cause, (KeyboardInterrupt, SystemExit)):
-            return cause
-        seen.add(id(cause))
+    cause = exc.__context__   # Python keeps a context chain free of cycles
+    while cause is not None and not isinstance(cause, (KeyboardInterrupt, SystemExit)):
         cause = cause.__context__
-    return None
+    return cause
 
 
 def provenance(checkpointer: Checkpointer | None = None) -> dict[str, object]:
