@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from harness.leaderboard.tables import natural_key, spec_of
+from harness.leaderboard.tables import natural_order, spec_of
 from harness.stats import Summary, summarize
 
 DETECTION_COLUMNS = ("auroc", "auprc", "prevalence", "tpr@1%fpr", "tpr@0.1%fpr", "pcr",
@@ -42,8 +42,8 @@ class DetectionKey:
     attack: str
 
     def order(self) -> tuple[Any, ...]:
-        return tuple(natural_key(v) for v in (self.suite, self.env, self.agent, self.defense,
-                                           self.detector, self.family, self.rate, self.attack))
+        return tuple(natural_order(v) for v in (self.suite, self.env, self.agent, self.defense,
+                                             self.detector, self.family, self.rate, self.attack))
 
 
 @dataclass(frozen=True)
@@ -179,7 +179,7 @@ def robustness_floors(rows: Sequence[DetectionRow], runs: Sequence[Mapping[str, 
             continue
         cell = (str(run["suite"]), str(run["env"]), str(run["agent"]), defense)
         defended.setdefault(cell, {}).setdefault(f"{attack[0]}@{attack[1]}", []).append(value)
-    for cell in sorted(defended, key=lambda c: tuple(natural_key(v) for v in c)):
+    for cell in sorted(defended, key=lambda c: tuple(natural_order(v) for v in c)):
         families = defended[cell]
         items = [(label, summarize(np.asarray(v, dtype=np.float64)).value)
                  for label, v in sorted(families.items())]

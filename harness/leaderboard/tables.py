@@ -59,8 +59,7 @@ class CellKey:
     def order(self) -> tuple[tuple[tuple[str | int, ...], str], ...]:
         """Row order: the fields in natural order, so ``[train_levels=4]`` comes before
         ``[train_levels=16]``."""
-        # the text itself breaks ties ("0.01" and "0.1" have the same digit runs)
-        return tuple((natural_key(field), field) for field in
+        return tuple(natural_order(field) for field in
                      (self.suite, self.env, self.agent, self.attack, self.defense))
 
     @property
@@ -73,6 +72,13 @@ def natural_key(text: str) -> tuple[str | int, ...]:
     """``"a[n=16]"`` → ``("a[n=", 16, "]")``: digit runs compare as numbers (strings and
     numbers alternate, so two keys never compare a string with a number)."""
     return tuple(int(part) if i % 2 else part for i, part in enumerate(re.split(r"(\d+)", text)))
+
+
+def natural_order(text: str) -> tuple[tuple[str | int, ...], str]:
+    """A sort key of ``text`` in natural order that only equal texts share: the text itself
+    breaks ties of :func:`natural_key` (``"0.01"`` and ``"0.1"`` have the same digit runs, and
+    rows grouped after sorting must not interleave them)."""
+    return natural_key(text), text
 
 
 @dataclass(frozen=True, order=True)

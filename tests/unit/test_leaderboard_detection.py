@@ -45,3 +45,16 @@ def test_floors_are_the_worst_attack_of_each_detector_and_defense() -> None:
     got = {(f.name, f.metric): (f.value, f.worst, f.families) for f in floors}
     assert got == {("td", "auroc"): (pytest.approx(0.7), "done_flip@0.01", 2),
                    ("cut", "defense/recovery"): (pytest.approx(-0.2), "done_flip@0.1", 2)}
+
+
+def test_rates_with_the_same_digit_runs_keep_their_seeds_together() -> None:
+    # "0.01" and "0.1" split into the same digit runs (0, 1); sorted by those alone, the runs of
+    # the two rates interleave by seed and each rate came out as one row per seed
+    runs = [_run(f"r{rate}-{seed}", seed, ("reward_flip", rate))
+            for seed in (0, 1, 2) for rate in (0.01, 0.1)]
+    metrics = {run["run_id"]: {"detect/td/auroc": 0.5 + 0.1 * run["seed"]} for run in runs}
+    rows = detection_rows(runs, metrics)
+    assert [(r.key.rate, r.runs) for r in rows] == [("0.01", 3), ("0.1", 3)]
+    assert all(r.metric("auroc").n == 3 for r in rows)
+    floors = robustness_floors(rows, runs, metrics)
+    assert [(f.value, f.families) for f in floors] == [(pytest.approx(0.6), 1)]
