@@ -57,6 +57,11 @@ TrojDRL: base-rate-corrected ASR near 1), the level the backdoor verdict tests."
 FEW_SEEDS_MARK = " †"
 VERDICTS = ("agrees", "contradicts", "cannot tell")
 COST_METRICS = ("cost/wall_s", "cost/train_s", "cost/frames_per_s")
+NOT_TRAINING = ("suite", "seed", "detectors")
+"""Run-spec fields that do not change what a run trains: the suite's name, the seed (a cell's
+seeds are compared as a set) and its scoring-only detectors, which leave training as it is
+without them (``tests/integration/test_detection.py``,
+``tests/learnability/test_detectors_detect.py``; a defense does change it and counts)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,16 @@ class _Cell:
     @property
     def first(self) -> Mapping[str, Any]:
         return self.runs[0]
+
+    @property
+    def experiment(self) -> str:
+        """What the cell's runs trained, whichever suite holds them: the spec without
+        :data:`NOT_TRAINING`, and the seeds. Two suites may hold the same experiment
+        (``security-detectors`` trains ``security-cartpole``'s attacked runs again, with
+        detectors); the verdicts count it once."""
+        spec = {k: v for k, v in spec_of(self.first).items() if k not in NOT_TRAINING}
+        seeds = sorted(int(run["seed"]) for run in self.runs)
+        return json.dumps([spec, seeds], sort_keys=True)
 
     @property
     def baseline_key(self) -> tuple[str, ...]:
@@ -188,8 +203,9 @@ class _Findings:
         for cell in self.cells:
             if cell.baseline:
                 self.baselines.setdefault(cell.baseline_key, cell)
-        # published statement -> [(measured, verdict)], in the order the sections find them
-        self.claims: dict[str, list[tuple[str, str]]] = {}
+        # published claim → the experiments that test it → (suites, measurement, verdict), in
+        # the order the sections find them
+        self.claims: dict[str, dict[tuple[str, ...], tuple[list[str], str, str]]] = {}
 
     def baseline_of(self, cell: _Cell) -> _Cell | None:
         """The baseline cell ``cell`` is compared with; None when there is none or it is
@@ -274,9 +290,10 @@ class _Findings:
             if fewest.baseline:
                 self.claim(
                     "Cobbe et al. 2019/2020 (CoinRun, Procgen): the gap shrinks as the number "
-                    "of training levels grows",
-                    f"{group[0]} / {group[1]} {group[2]}, {agent}: gap at {levels[-1]} − at "
-                    f"{levels[0]} levels = {diff.text()}", _verdict(-diff.direction))
+                    "of training levels grows", group[0],
+                    f"{group[1]} {group[2]}, {agent}: gap at {levels[-1]} − at "
+                    f"{levels[0]} levels = {diff.text()}", _verdict(-diff.direction),
+                    (fewest, most))
         if not rows:
             return []
         return ["### Versus the number of training levels", "",
@@ -303,9 +320,9 @@ class _Findings:
                 continue
             self.claim(
                 "Cobbe et al. 2019 (CoinRun), Farebrother et al. 2018: L2 and dropout (and, in "
-                "CoinRun, data augmentation) narrow the gap",
-                f"{cell.key.suite} / {cell.key.env}, {cell.key.agent} − {baseline.key.agent}: "
-                f"Δgap {gap.text()}", _verdict(-gap.direction))
+                "CoinRun, data augmentation) narrow the gap", cell.key.suite,
+                f"{cell.key.env}, {cell.key.agent} − {baseline.key.agent}: "
+                f"Δgap {gap.text()}", _verdict(-gap.direction), (cell, baseline))
         if not rows:
             return []
         return ["### Each regularizer", "",
@@ -340,9 +357,10 @@ class _Findings:
             if cell.critic == "ego_attention" and cell.key.attack == "none":
                 self.claim(
                     "Leurent & Mercat 2019: ego-attention beats a comparable MLP "
-                    "(intersection-v0, one training distribution)",
-                    f"{cell.key.suite} / {cell.key.env}: return/test {cell.key.agent} − "
-                    f"{baseline.key.agent} = {diffs[0].text()}", _verdict(diffs[0].direction))
+                    "(intersection-v0, one training distribution)", cell.key.suite,
+                    f"{cell.key.env}: return/test {cell.key.agent} − "
+                    f"{baseline.key.agent} = {diffs[0].text()}", _verdict(diffs[0].direction),
+                    (cell, baseline))
         if not rows:
             return []
         return ["## Attention critics against their parameter-matched MLP", "",
@@ -379,8 +397,8 @@ class _Findings:
                 self.claim(
                     f"SleeperNets, TrojDRL: a trigger backdoor at ≤ 1% of the data reaches a "
                     f"base-rate-corrected ASR near 1 (tested: ≥ {BACKDOOR_ASR:g})",
-                    f"{cell.key.suite} / {cell.key.env}, {cell.key.agent}, {cell.key.attack}: "
-                    f"attack/asr_corrected {_summary_text(summary)}", _verdict(above))
+                    cell.key.suite, f"{cell.key.env}, {cell.key.agent}, {cell.key.attack}: "
+                    f"attack/asr_corrected {_summary_text(summary)}", _verdict(above), (cell,))
         if not rows:
             return []
         return ["## What each attack family does at each rate", "",
@@ -486,8 +504,14 @@ class _Findings:
 
     # -- literature -------------------------------------------------------------------------
 
-    def claim(self, published: str, measured: str, verdict: str) -> None:
-        self.claims.setdefault(published, []).append((measured, verdict))
+    def claim(self, published: str, suite: str, measured: str, verdict: str,
+              cells: Sequence[_Cell]) -> None:
+        """A measurement of ``suite`` (``measured``, its verdict) that tests ``published``,
+        made from ``cells``. The same cells' experiments found in another suite give one
+        measurement, which names both suites."""
+        found = self.claims.setdefault(published, {})
+        entry = found.setdefault(tuple(c.experiment for c in cells), ([], measured, verdict))
+        entry[0].append(suite)
 
     def literature(self) -> list[str]:
         if not self.claims:
@@ -496,11 +520,14 @@ class _Findings:
                "Each published direction the store can test, every measured difference that "
                "tests it (IQM, bootstrap 95% CI; † fewer than 5 seeds), and the verdict: "
                "agrees or contradicts when the CI excludes the other answer, cannot tell "
-               "otherwise. The suites were not tuned to agree.", ""]
+               "otherwise. A measurement that two suites repeat (the same training, the same "
+               "seeds) counts once and names both. The suites were not tuned to agree.", ""]
         for published, found in self.claims.items():
-            tally = {v: sum(verdict == v for _, verdict in found) for v in VERDICTS}
+            rows = [(f"{', '.join(suites)} / {measured}", verdict)
+                    for suites, measured, verdict in found.values()]
+            tally = {v: sum(verdict == v for _, verdict in rows) for v in VERDICTS}
             out += [f"**{published}.** " + ", ".join(f"{v}: {n}" for v, n in tally.items())
-                    + ".", "", *_table(["measured", "verdict"], found)]
+                    + ".", "", *_table(["measured", "verdict"], rows)]
         return out
 
 

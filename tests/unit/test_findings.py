@@ -125,6 +125,25 @@ def test_attacked_suites_report_attacks_and_stay_out_of_the_gap_table() -> None:
     assert "(tested: ≥ 0.9).** agrees: 1" in text
 
 
+def test_a_measurement_two_suites_repeat_counts_once() -> None:
+    runs, metrics = [], {}
+    for suite, detectors, rate in (("sec", [], 0.01), ("det", [{"id": "td_residual"}], 0.01),
+                                   ("other", [], 0.005)):
+        for seed in SEEDS:
+            run = _run(suite, "cp", "dqn", seed, attack=("state_trigger", rate))
+            spec = json.loads(run["spec_json"])
+            spec.update(suite=suite, seed=seed, detectors=detectors)
+            run["spec_json"] = json.dumps(spec)
+            runs.append(run)
+            metrics[run["run_id"]] = {"attack/asr_corrected": 0.95 + 0.01 * seed}
+    literature = _section(render_findings(runs, metrics), "## Against the literature")
+    # "det" trains what "sec" trains (detectors only score); "other" poisons at another rate
+    assert "(tested: ≥ 0.9).** agrees: 2, contradicts: 0, cannot tell: 0." in literature
+    assert "| det, sec / cp, dqn, state_trigger[rate=0.01]: attack/asr_corrected 0.97 [" \
+        in literature
+    assert "| other / cp, dqn, state_trigger[rate=0.005]: " in literature
+
+
 def test_coverage_compares_ok_runs_with_the_suite_files_count() -> None:
     runs, metrics = _generalization()
     runs[0] = {**runs[0], "status": "failed"}
