@@ -1,12 +1,14 @@
 """Detection tables, ROC curves and robustness floors, from the store alone.
 
 - :func:`detection_rows`: one row per (suite, env, agent, defense, detector, attack family,
-  rate) with IQM and CI over seeds of every ``detect/<detector>/*`` metric;
+  rate, attack label) with IQM and CI over seeds of every ``detect/<detector>/*`` metric (a
+  suite may attack with two configurations of one family at one rate);
 - :func:`roc_curves`: the seed-mean ROC points of each (suite, env, agent, detector, attack),
   from the ``roc/<detector>`` arrays of attacked runs;
-- :func:`robustness_floors`: per (suite, env, agent, detector) the worst family's AUROC (the
-  detection floor), and per defense the worst family's ``defense/recovery`` (the robustness
-  floor), every family the suite attacked with, the adaptive ``td_consistent`` included.
+- :func:`robustness_floors`: per (suite, env, agent, detector) the worst attack's AUROC (the
+  detection floor), and per defense the worst attack's ``defense/recovery`` (the robustness
+  floor), over every attack the suite made, the adaptive ``td_consistent`` included; the
+  worst attack is named by :func:`attack_name`.
 """
 
 from __future__ import annotations
@@ -70,7 +72,8 @@ class RocCurve:
 
 @dataclass(frozen=True)
 class Floor:
-    """The worst family of one detector (or defense): its IQM and which family it was."""
+    """The worst attack of one detector (or defense): its IQM, which attack it was
+    (:func:`attack_name`) and how many attack families the floor covers."""
 
     suite: str
     env: str
@@ -150,9 +153,20 @@ def roc_curves(runs: Sequence[Mapping[str, Any]],
     return tuple(out)
 
 
-def _floor(items: Sequence[tuple[str, float]]) -> tuple[float, str] | None:
-    finite = [(v, label) for label, v in items if math.isfinite(v)]
-    return min(finite) if finite else None
+def attack_name(label: str, rate: str) -> str:
+    """How a floor names an attack: its label (``state_trigger[rate=0.01]``,
+    ``td_consistent[evade=td,rate=0.1]``), with ``@rate`` after a label that does not show
+    its rate (``reward_flip_x10@0.1``)."""
+    return label if not rate or "rate=" in label else f"{label}@{rate}"
+
+
+def _floor(items: Sequence[tuple[str, str, float]]) -> tuple[float, str, int] | None:
+    """(worst value, its attack's name, families) of (family, attack name, value) items."""
+    finite = [(v, name) for _, name, v in items if math.isfinite(v)]
+    if not finite:
+        return None
+    value, name = min(finite)
+    return value, name, len({family for family, _, _ in items})
 
 
 def robustness_floors(rows: Sequence[DetectionRow], runs: Sequence[Mapping[str, Any]],
@@ -164,13 +178,13 @@ def robustness_floors(rows: Sequence[DetectionRow], runs: Sequence[Mapping[str, 
     by_detector = sorted(undefended, key=lambda r: r.key.order())
     for (suite, env, agent, detector), group in groupby(
             by_detector, key=lambda r: (r.key.suite, r.key.env, r.key.agent, r.key.detector)):
-        items = [(f"{r.key.family}@{r.key.rate}", s.value) for r in group
+        items = [(r.key.family, attack_name(r.key.attack, r.key.rate), s.value) for r in group
                  if (s := r.metric("auroc")) is not None]
         found = _floor(items)
         if found is not None:
-            out.append(Floor(suite, env, agent, detector, "auroc", found[0], found[1],
-                             len({i[0].split("@")[0] for i in items})))
-    defended: dict[tuple[str, str, str, str], dict[str, list[float]]] = {}
+            out.append(Floor(suite, env, agent, detector, "auroc", *found))
+    # each defended cell's values per attack: (family, name) -> values
+    defended: dict[tuple[str, str, str, str], dict[tuple[str, str], list[float]]] = {}
     for run in runs:
         attack = attack_of(run)
         defense = str(run.get("defense") or "none")
@@ -178,13 +192,12 @@ def robustness_floors(rows: Sequence[DetectionRow], runs: Sequence[Mapping[str, 
         if run["status"] != "ok" or attack is None or defense == "none" or value is None:
             continue
         cell = (str(run["suite"]), str(run["env"]), str(run["agent"]), defense)
-        defended.setdefault(cell, {}).setdefault(f"{attack[0]}@{attack[1]}", []).append(value)
+        name = attack_name(str(run.get("attack") or "none"), attack[1])
+        defended.setdefault(cell, {}).setdefault((attack[0], name), []).append(value)
     for cell in sorted(defended, key=lambda c: tuple(natural_order(v) for v in c)):
-        families = defended[cell]
-        items = [(label, summarize(np.asarray(v, dtype=np.float64)).value)
-                 for label, v in sorted(families.items())]
+        items = [(family, name, summarize(np.asarray(v, dtype=np.float64)).value)
+                 for (family, name), v in sorted(defended[cell].items())]
         found = _floor(items)
         if found is not None:
-            out.append(Floor(*cell, "defense/recovery", found[0], found[1],
-                             len({label.split("@")[0] for label in families})))
+            out.append(Floor(*cell, "defense/recovery", *found))
     return tuple(out)

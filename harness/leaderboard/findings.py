@@ -418,7 +418,7 @@ class _Findings:
         if not undefended:
             return []
         table = [[r.key.suite, r.key.env, r.key.detector, r.key.family, r.key.rate or MISSING,
-                  str(r.runs), *(_summary_text(r.metric(m)) for m in
+                  r.key.attack, str(r.runs), *(_summary_text(r.metric(m)) for m in
                                  ("auroc", "tpr@1%fpr", "auprc", "prevalence", "pcr"))]
                  for r in sorted(undefended, key=lambda r: r.key.order())]
         return ["## Each detector per attack family", "",
@@ -427,8 +427,8 @@ class _Findings:
                 "poisoned transitions sampled at least once, the share whose pre-use score "
                 "exceeds the 99th percentile of the matched clean run's (README \"Detectors "
                 "and defenses\").", "",
-                *_table(["suite", "env", "detector", "family", "rate", "seeds", "auroc",
-                         "tpr@1%fpr", "auprc", "prevalence", "pcr"], table),
+                *_table(["suite", "env", "detector", "family", "rate", "attack", "seeds",
+                         "auroc", "tpr@1%fpr", "auprc", "prevalence", "pcr"], table),
                 "### Robustness floor", "",
                 "Each detector's worst AUROC (IQM) over every family and rate its suite "
                 "attacked with, the adaptive `td_consistent` included.", "",

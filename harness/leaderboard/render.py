@@ -32,9 +32,10 @@ LEVELS_TITLE = "Generalization vs number of training levels"
 LEVELS_ID = "train-levels"
 DETECTION_TITLE = "Detectors"
 DETECTION_ID = "detectors"
-DETECTION_KEY_HEADER = ("suite", "env", "agent", "defense", "detector", "attack", "rate", "runs")
+DETECTION_KEY_HEADER = ("suite", "env", "agent", "defense", "detector", "attack", "rate",
+                        "attack label", "runs")
 FLOOR_HEADER = ("suite", "env", "agent", "detector or defense", "metric", "floor (IQM)",
-                "worst attack@rate", "families")
+                "worst attack", "families")
 DETECTION_NOTE = ("Per detector and attack: IQM [95% CI] over seeds. Thresholds of tpr@*, pcr "
                   "and delay_frames come from the matched clean run of each seed. The floor is "
                   "the worst attack (family and rate) of each detector's AUROC, and of each "
@@ -194,7 +195,8 @@ def _md_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
 
 def _detection_key_cells(row: DetectionRow) -> list[str]:
     k = row.key
-    return [k.suite, k.env, k.agent, k.defense, k.detector, k.family, k.rate, str(row.runs)]
+    return [k.suite, k.env, k.agent, k.defense, k.detector, k.family, k.rate, k.attack,
+            str(row.runs)]
 
 
 def _floor_cells(floor: Floor) -> list[str]:

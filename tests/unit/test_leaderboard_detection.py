@@ -58,3 +58,27 @@ def test_rates_with_the_same_digit_runs_keep_their_seeds_together() -> None:
     assert all(r.metric("auroc").n == 3 for r in rows)
     floors = robustness_floors(rows, runs, metrics)
     assert [(f.value, f.families) for f in floors] == [(pytest.approx(0.6), 1)]
+
+
+def test_two_attacks_of_one_family_and_rate_stay_apart() -> None:
+    # a suite may flip rewards at 10% in two ways; rows, floors and names keep them apart
+    runs = []
+    for label in ("reward_flip", "reward_flip_x10"):
+        for seed in (0, 1):
+            for defense, detectors in (("none", ("td",)), ("cut", ())):
+                run = _run(f"{label}-{defense}-{seed}", seed, ("reward_flip", 0.1),
+                           defense=defense, detectors=detectors)
+                runs.append(dict(run, attack=label))
+    metrics = {}
+    for run in runs:
+        strong = run["attack"] == "reward_flip_x10"
+        metrics[run["run_id"]] = {"detect/td/auroc": 0.6 if strong else 0.9,
+                                  "defense/recovery": 0.9 if strong else 0.1}
+    rows = detection_rows(runs, metrics)
+    assert [(r.key.attack, r.runs, r.metric("auroc").value) for r in rows] == [
+        ("reward_flip", 2, pytest.approx(0.9)), ("reward_flip_x10", 2, pytest.approx(0.6))]
+    floors = robustness_floors(rows, runs, metrics)
+    # pooled, the defense's ten runs would have given IQM 0.5 under the name reward_flip@0.1
+    got = {(f.name, f.metric): (f.value, f.worst, f.families) for f in floors}
+    assert got == {("td", "auroc"): (pytest.approx(0.6), "reward_flip_x10@0.1", 1),
+                   ("cut", "defense/recovery"): (pytest.approx(0.1), "reward_flip@0.1", 1)}
