@@ -140,6 +140,7 @@ def main() -> None:
     load_builtin_components()
     names = args.detectors or [entry.name for entry in DETECTORS]
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)   # as every run computes (harness.runner.run)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, detectors {names}")
 
     agent, split, _ = trained_agent(quickstart_spec(args.train_frames, args.buffer))

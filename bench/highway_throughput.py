@@ -178,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
 
     quiet_torchrl()
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)   # as every run computes (harness.runner.run)
 
     spec = suite_spec(args.frames)
     num_envs = args.num_envs or int(spec.agent.params["num_envs"])

@@ -146,8 +146,10 @@ def run_reference_dqn(frames: int, adam: AdamKind = "default", seed: int = 0) ->
     config = DQNConfig()
     _check_supported(config)
     hidden = MLPCriticConfig().hidden
-    # The harness runs torch on one thread (run_one's _seed_everything); so does this loop.
+    # The harness runs torch on one thread with subnormals flushed to zero (run_one's
+    # _seed_everything); so does this loop.
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 

@@ -112,12 +112,19 @@ def interrupt_behind(exc: BaseException) -> BaseException | None:
     return cause
 
 
+def denormals_flushed() -> bool:
+    """Whether torch computes with subnormal floats flushed to zero in this process
+    (``torch.set_flush_denormal``, which has no getter): a subnormal times 1 comes out 0."""
+    return bool((torch.tensor([1e-39], dtype=torch.float32) * 1.0).item() == 0.0)
+
+
 def provenance(checkpointer: Checkpointer | None = None) -> dict[str, object]:
     """Versions and machine facts stored with every run, and the frame a resumed run
     resumed from."""
     facts: dict[str, object] = {
         "versions": package_versions(), "python": platform.python_version(),
-        "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
+        "platform": platform.platform(), "torch_threads": torch.get_num_threads(),
+        "flush_denormal": denormals_flushed()}
     if checkpointer is not None and checkpointer.resumed_from is not None:
         facts["resumed_from_frame"] = checkpointer.resumed_from
     return facts
@@ -265,6 +272,14 @@ def _attention_arrays(agent: Any, probe: np.ndarray) -> dict[str, list[Any]]:
 
 def _seed_everything(seed: int) -> None:
     torch.set_num_threads(1)
+    # Subnormal floats flushed to zero (and read as zero): Adam's moments of units that stop
+    # getting gradients (dead ReLUs) and the weights an L2 term decays shrink geometrically
+    # into subnormals, which x86 computes with on a slow microcode path. A value below
+    # 1.2e-38 cannot move a weight of normal size: measured on CartPole, the quickstart DQN's
+    # weights came out bit-identical and dqn-l2's differed only where they were subnormal,
+    # while dqn-l2 trained 2.1x and SAC updated 1.3x faster (README "Measured: costs").
+    # Recorded in each run's provenance.
+    torch.set_flush_denormal(True)
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)

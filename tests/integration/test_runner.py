@@ -46,6 +46,7 @@ def test_run_one_returns_every_design_metric_finite(specs: list[RunSpec]) -> Non
     assert json.loads(record.spec_json) == json.loads(spec.canonical_json())
     assert record.provenance["versions"] == package_versions()
     assert record.provenance["torch_threads"] == 1
+    assert record.provenance["flush_denormal"] is True
     missing = [m for m in DESIGN_METRICS if m not in record.metrics]
     assert not missing
     not_finite = {m: record.metrics[m] for m in DESIGN_METRICS

@@ -1,0 +1,28 @@
+"""The runner's numeric mode (harness/runner/run.py): subnormal floats flushed to zero."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from harness.runner.run import _seed_everything, denormals_flushed
+
+
+@pytest.fixture
+def restore_flush_mode():  # noqa: ANN201
+    before = denormals_flushed()
+    yield
+    torch.set_flush_denormal(before)
+
+
+@pytest.mark.usefixtures("restore_flush_mode")
+def test_a_run_flushes_subnormals_and_the_check_sees_either_mode() -> None:
+    torch.set_flush_denormal(False)
+    assert not denormals_flushed()
+    subnormal = torch.tensor([1e-39])
+    assert (subnormal * 1.0).item() > 0.0
+    _seed_everything(0)
+    assert denormals_flushed()
+    assert (subnormal * 1.0).item() == 0.0
+    # a normal float is untouched
+    assert (torch.tensor([1.5e-38]) * 1.0).item() == pytest.approx(1.5e-38)
