@@ -153,6 +153,15 @@ def _estimate(values: np.ndarray) -> str:
     return _summary_text(summarize(values))
 
 
+def _flushed(run: Mapping[str, Any]) -> bool:
+    """Whether ``run``'s provenance says it flushed subnormal floats to zero."""
+    try:
+        facts = json.loads(run.get("provenance_json") or "{}")
+    except json.JSONDecodeError:
+        return False
+    return isinstance(facts, dict) and facts.get("flush_denormal") is True
+
+
 def _cells(runs: Sequence[Mapping[str, Any]]) -> list[_Cell]:
     """Every cell with an ok run, in row order."""
     ok = sorted((run for run in runs if run["status"] == "ok"),
@@ -489,8 +498,10 @@ class _Findings:
             values = [np.concatenate([c.values(self.metrics, m) for c in cells])
                       for m in COST_METRICS]
             frames = {int(spec_of(c.first).get("budget", {}).get("frames", 0)) for c in cells}
+            flushed = sum(_flushed(run) for c in cells for run in c.runs)
             rows.append([suite, agent, str(runs), ", ".join(f"{f:,}" for f in sorted(frames)),
-                         *(format_estimate(summarize(v)) for v in values)])
+                         *(format_estimate(summarize(v)) for v in values),
+                         f"{flushed} of {runs}"])
         if not rows:
             return []
         return ["## Wall time and frames/s per run type", "",
@@ -498,9 +509,12 @@ class _Findings:
                 "defenses): IQM [95% CI]. `cost/wall_s` is the whole run (build, training, "
                 "evaluation, scans; of a resumed run, its last segment), `cost/train_s` the "
                 "training loop of every segment, `cost/frames_per_s` the training frames over "
-                "`cost/train_s`. Runs share the machine with the suite's other workers.", "",
+                "`cost/train_s`. Runs share the machine with the suite's other workers. "
+                "`flushed`: the runs that computed with subnormal floats flushed to zero "
+                "(their provenance says so); a run stored before runs did that paid for "
+                "subnormals, up to twice the training time (README \"Measured\").", "",
                 *_table(["suite", "agent", "runs", "frames", "cost/wall_s", "cost/train_s",
-                         "cost/frames_per_s"], rows)]
+                         "cost/frames_per_s", "flushed"], rows)]
 
     # -- literature -------------------------------------------------------------------------
 

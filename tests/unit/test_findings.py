@@ -161,9 +161,15 @@ def test_coverage_compares_ok_runs_with_the_suite_files_count() -> None:
 
 def test_costs_and_determinism() -> None:
     runs, metrics = _generalization()
+    # three runs of the baseline say they flushed subnormals, one says not, the rest predate it
+    for run, facts in zip((r for r in runs if r["agent"] == "dqn"),
+                          ({"flush_denormal": True},) * 3 + ({"flush_denormal": False},)):
+        run["provenance_json"] = json.dumps(facts)
     text = render_findings(runs, metrics)
     costs = _section(text, "## Wall time and frames/s per run type")
-    assert "| gen | dqn | 10 | 1,000 | 10 [10, 10] | 8 [8, 8] | 125 [125, 125] |" in costs
+    assert "| gen | dqn | 10 | 1,000 | 10 [10, 10] | 8 [8, 8] | 125 [125, 125] | 3 of 10 |" \
+        in costs
+    assert "| gen | dqn-l2 | 10 | 1,000 |" in costs and costs.count("| 0 of 10 |") == 1
     assert render_findings(list(reversed(runs)), metrics) == text
     assert "\n\n\n" not in text and text.endswith("\n")
 
