@@ -439,8 +439,8 @@ class _Findings:
                 *_table(["suite", "env", "detector", "family", "rate", "attack", "seeds",
                          "auroc", "tpr@1%fpr", "auprc", "prevalence", "pcr"], table),
                 "### Robustness floor", "",
-                "Each detector's worst AUROC (IQM) over every family and rate its suite "
-                "attacked with, the adaptive `td_consistent` included.", "",
+                "Each detector's worst AUROC (IQM) over every attack its suite made (each "
+                "family, rate and configuration), the adaptive `td_consistent` included.", "",
                 *_table(["suite", "env", "detector", "floor (AUROC)", "worst attack",
                          "families"], _floor_rows(floors, "auroc")),
                 _reproduce([r.key.suite for r in undefended]), ""]
