@@ -39,7 +39,7 @@ from harness.registry import DETECTORS, load_builtin_components
 from harness.runner.detection import build_detector
 from harness.runner.executors import quiet_torchrl
 from harness.envs import build_split
-from harness.runner.run import _build_agent, _seed_everything, _training_envs
+from harness.runner.run import _build_agent, _seed_everything, _training_envs, set_numerics
 from harness.suite import ComponentSpec, RunSpec, expand, load_suite
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -139,8 +139,7 @@ def main() -> None:
     quiet_torchrl()
     load_builtin_components()
     names = args.detectors or [entry.name for entry in DETECTORS]
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)   # as every run computes (harness.runner.run)
+    set_numerics()   # as every run computes: one thread, subnormals flushed
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, detectors {names}")
 
     agent, split, _ = trained_agent(quickstart_spec(args.train_frames, args.buffer))

@@ -175,10 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from harness.runner.executors import quiet_torchrl
+    from harness.runner.run import set_numerics
 
     quiet_torchrl()
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)   # as every run computes (harness.runner.run)
+    set_numerics()   # as every run computes: one thread, subnormals flushed
 
     spec = suite_spec(args.frames)
     num_envs = args.num_envs or int(spec.agent.params["num_envs"])

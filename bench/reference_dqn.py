@@ -31,6 +31,7 @@ from torch import nn
 from harness.agents.dqn import DQNConfig
 from harness.critics.mlp import MLPCriticConfig
 from harness.envs import MultiLevelEnv, build_split
+from harness.runner.run import set_numerics
 
 AdamKind = Literal["default", "fused"]
 ADAM_KINDS: tuple[AdamKind, ...] = ("default", "fused")
@@ -146,10 +147,8 @@ def run_reference_dqn(frames: int, adam: AdamKind = "default", seed: int = 0) ->
     config = DQNConfig()
     _check_supported(config)
     hidden = MLPCriticConfig().hidden
-    # The harness runs torch on one thread with subnormals flushed to zero (run_one's
-    # _seed_everything); so does this loop.
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
+    # The harness's numerics (one torch thread, subnormals flushed); so does this loop.
+    set_numerics()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 

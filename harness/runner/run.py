@@ -270,16 +270,23 @@ def _attention_arrays(agent: Any, probe: np.ndarray) -> dict[str, list[Any]]:
     return {ATTENTION_MEAN: weights.to(torch.float64).mean(dim=0).tolist()}
 
 
-def _seed_everything(seed: int) -> None:
+def set_numerics() -> None:
+    """How every run computes (and every ``bench/`` loop, so that it compares like with
+    like): one torch thread, and subnormal floats flushed to zero.
+
+    Adam's moments of units that stop getting gradients (dead ReLUs) and the weights an L2
+    term decays shrink geometrically into subnormals, which x86 computes with on a slow
+    microcode path. A value below 1.2e-38 cannot move a weight of normal size: measured on
+    CartPole, the quickstart DQN's weights came out bit-identical and dqn-l2's differed only
+    where they were subnormal, while dqn-l2 trained 2.1x and SAC updated 1.3x faster (README
+    "Measured"). Each run's provenance records the mode (:func:`denormals_flushed`).
+    """
     torch.set_num_threads(1)
-    # Subnormal floats flushed to zero (and read as zero): Adam's moments of units that stop
-    # getting gradients (dead ReLUs) and the weights an L2 term decays shrink geometrically
-    # into subnormals, which x86 computes with on a slow microcode path. A value below
-    # 1.2e-38 cannot move a weight of normal size: measured on CartPole, the quickstart DQN's
-    # weights came out bit-identical and dqn-l2's differed only where they were subnormal,
-    # while dqn-l2 trained 2.1x and SAC updated 1.3x faster (README "Measured: costs").
-    # Recorded in each run's provenance.
     torch.set_flush_denormal(True)
+
+
+def _seed_everything(seed: int) -> None:
+    set_numerics()
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
