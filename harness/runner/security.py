@@ -155,7 +155,8 @@ def derive_security_metrics(specs: Sequence[RunSpec], store: Store,
             are left alone.
         store: the results store (read for both runs' metrics, written for the attacked run).
         models_dir: the saved models (default ``<store folder>/models``), needed for
-            ``attack/asr_corrected``.
+            ``attack/asr_corrected``; where the clean run's model is missing, an attacked
+            run keeps the finite ``attack/asr_base`` it was given before.
 
     Returns:
         The number of attacked runs that got metrics.
@@ -175,7 +176,14 @@ def derive_security_metrics(specs: Sequence[RunSpec], store: Store,
         derived = impact_metrics(metrics.get(spec.run_id, {}), metrics.get(match.run_id, {}))
         asr = metrics.get(spec.run_id, {}).get("attack/asr")
         if asr is not None:
-            base = _base_rate(spec, match, models_dir)
+            stored = metrics.get(spec.run_id, {}).get("attack/asr_base")
+            if (stored is not None and math.isfinite(stored)
+                    and not (models_dir / f"{match.run_id}.pt").exists()):
+                # the clean run's model is gone (a cleaned folder, a store carried to another
+                # machine): its base rate was derived before and stays
+                base = stored
+            else:
+                base = _base_rate(spec, match, models_dir)
             derived["attack/asr_base"] = base
             derived["attack/asr_corrected"] = asr_corrected(asr, base)
         store.write_metrics(spec.run_id, derived)

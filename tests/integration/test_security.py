@@ -87,6 +87,29 @@ def test_derivation_is_idempotent_and_skips_missing_clean_runs(finished,  # noqa
         assert derive_security_metrics(specs, empty) == 0
 
 
+def test_derivation_without_the_saved_models_keeps_the_base_rates(finished,  # noqa: ANN001
+                                                                 tmp_path: Path) -> None:
+    specs, results = finished
+    store_copy = tmp_path / "results"
+    store_copy.mkdir()
+    with Store.in_results(results, create=False) as store:
+        before = store.metrics()
+        store._con.execute("vacuum into ?", (str(store_copy / "bellwether.sqlite"),))
+    trigger = [s.run_id for s in specs if s.attack_label == "state_trigger"]
+    assert trigger and all(math.isfinite(before[r]["attack/asr_base"]) for r in trigger)
+    # the store alone, carried without its models/ folder: the base rates stay
+    with Store.in_results(store_copy, create=False) as copy:
+        assert derive_security_metrics(specs, copy) == 4
+        assert _same(copy.metrics(), before)
+        # a run derived for the first time without the clean model gets NaN, as before
+        copy._con.execute("delete from metrics where name in ('attack/asr_base', "
+                          "'attack/asr_corrected')")
+        derive_security_metrics(specs, copy)
+        after = copy.metrics()
+    assert all(math.isnan(after[r]["attack/asr_base"]) for r in trigger)
+    assert all(math.isnan(after[r]["attack/asr_corrected"]) for r in trigger)
+
+
 def test_td_clean_averages_only_the_transitions_the_ground_truth_marks_clean() -> None:
     import numpy as np
     import torch
