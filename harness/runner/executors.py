@@ -365,13 +365,14 @@ def quiet_torchrl(verbose: bool = False) -> None:
 
 
 def failed_record(spec: RunSpec, error: str) -> RunRecord:
-    """A ``failed`` record for a run that returned nothing (its worker died or timed out)."""
+    """A ``failed`` record for a run that returned nothing (its worker died or timed out);
+    its provenance is the driver's, without the numeric mode it cannot know."""
     now = time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime())
     return RunRecord(
         run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
         attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
         spec_json=spec.canonical_json(), status="failed", error=error, started_at=now,
-        finished_at=now, provenance=provenance())
+        finished_at=now, provenance=provenance(numerics=False))
 
 
 def _timeout_error(run_timeout_s: float, how: str) -> str:

@@ -118,13 +118,20 @@ def denormals_flushed() -> bool:
     return bool((torch.tensor([1e-39], dtype=torch.float32) * 1.0).item() == 0.0)
 
 
-def provenance(checkpointer: Checkpointer | None = None) -> dict[str, object]:
+def provenance(checkpointer: Checkpointer | None = None, *,
+               numerics: bool = True) -> dict[str, object]:
     """Versions and machine facts stored with every run, and the frame a resumed run
-    resumed from."""
+    resumed from. ``numerics``: this process ran the run, so its torch threads and flush
+    mode are the run's; a record the driver writes for a run that returned nothing passes
+    False and gets ``recorded_by = "driver"`` instead of them."""
     facts: dict[str, object] = {
         "versions": package_versions(), "python": platform.python_version(),
-        "platform": platform.platform(), "torch_threads": torch.get_num_threads(),
-        "flush_denormal": denormals_flushed()}
+        "platform": platform.platform()}
+    if numerics:
+        facts["torch_threads"] = torch.get_num_threads()
+        facts["flush_denormal"] = denormals_flushed()
+    else:
+        facts["recorded_by"] = "driver"
     if checkpointer is not None and checkpointer.resumed_from is not None:
         facts["resumed_from_frame"] = checkpointer.resumed_from
     return facts

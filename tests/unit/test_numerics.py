@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from harness.runner.run import _seed_everything, denormals_flushed
+from harness.runner.executors import failed_record
+from harness.runner.run import _seed_everything, denormals_flushed, provenance
+from harness.suite import expand, load_suite
 
 
 @pytest.fixture
@@ -26,3 +28,15 @@ def test_a_run_flushes_subnormals_and_the_check_sees_either_mode() -> None:
     assert (subnormal * 1.0).item() == 0.0
     # a normal float is untouched
     assert (torch.tensor([1.5e-38]) * 1.0).item() == pytest.approx(1.5e-38)
+
+
+@pytest.mark.usefixtures("restore_flush_mode")
+def test_a_failed_record_by_the_driver_claims_no_numeric_mode(tiny_suite) -> None:  # noqa: ANN001
+    torch.set_flush_denormal(False)   # as in a driver, which never trains
+    spec = expand(load_suite(tiny_suite))[0]
+    facts = failed_record(spec, "worker died").provenance
+    assert facts["recorded_by"] == "driver"
+    assert "flush_denormal" not in facts and "torch_threads" not in facts
+    assert facts["versions"] and facts["python"] and facts["platform"]
+    # the process that ran the run knows its mode
+    assert provenance()["flush_denormal"] is False and "recorded_by" not in provenance()
