@@ -16,10 +16,16 @@ Every run with a results folder saves ``<results>/scores/<run_id>.pt`` (load it 
 bool [N]}`` in storage order, and ``"online"`` (``TransitionMonitor.arrays``, by write serial).
 Clean runs are saved too: they calibrate the thresholds.
 
-After a suite (the driver), :func:`derive_detection_metrics` takes every threshold from the
-matched clean run of the same seed, never from the attacked run: τ at 1% and 0.1% FPR of its
-hindsight scores gives ``tpr@1%fpr`` and ``tpr@0.1%fpr``; τ at its 99th percentile of
-pre-use online scores gives ``pcr`` and ``delay_frames``. :func:`derive_defense_metrics` writes
+A clean run (no attack) also stores those thresholds as metrics (:func:`clean_thresholds`):
+``detect/<label>/threshold@1%fpr`` and ``threshold@0.1%fpr`` of its hindsight scores and
+``online_threshold`` of its pre-use online scores.
+
+After a suite, or when it is interrupted (the driver), :func:`derive_detection_metrics` takes
+every threshold from the matched clean run of the same seed, never from the attacked run: τ
+at 1% and 0.1% FPR of its hindsight scores gives ``tpr@1%fpr`` and ``tpr@0.1%fpr``; τ at its
+99th percentile of pre-use online scores gives ``pcr`` and ``delay_frames``. It reads the τ the
+clean run stored (so the clean run's scores file is not needed), or computes them from its
+saved scores for a clean run stored before clean runs stored them. :func:`derive_defense_metrics` writes
 ``defense/cpr`` onto defended clean runs and ``defense/recovery`` onto defended attacked runs.
 """
 
@@ -56,8 +62,13 @@ log = logging.getLogger(__name__)
 SCORES_DIRNAME = "scores"
 CALIBRATION_FPRS: dict[str, float] = {"tpr@1%fpr": 0.01, "tpr@0.1%fpr": 0.001}
 """Metric name → false-positive rate on the matched clean run that sets the threshold."""
+CALIBRATION_THRESHOLDS: dict[str, str] = {"tpr@1%fpr": "threshold@1%fpr",
+                                          "tpr@0.1%fpr": "threshold@0.1%fpr"}
+"""Metric name → the clean run's metric that stores its threshold (``detect/<label>/…``)."""
 ONLINE_FPR = 0.01
 """pcr and delay_frames flag above the matched clean run's 99th percentile of pre-use scores."""
+ONLINE_THRESHOLD = "online_threshold"
+"""The clean run's metric (``detect/<label>/online_threshold``) that stores that percentile."""
 ROC_PREFIX = "roc/"
 DEFENSE_RETURN = "return/test"
 """The return J of defense/cpr and defense/recovery."""
@@ -121,6 +132,9 @@ def run_detection_metrics(spec: RunSpec, agent: Any, monitor: TransitionMonitor 
     for label in monitor.detectors:
         metrics[f"detect/{label}/online_s"] = monitor.seconds(label)
     metrics.update(monitor.defense_metrics())
+    online = monitor.arrays()
+    if spec.attack is None:
+        metrics.update(clean_thresholds(scores, online))
     # ground truth for the metrics only: the detectors above never saw it
     poisoned = ~clean_transitions(agent)
     if spec.attack is not None:
@@ -134,7 +148,7 @@ def run_detection_metrics(spec: RunSpec, agent: Any, monitor: TransitionMonitor 
         scores_dir.mkdir(parents=True, exist_ok=True)
         torch.save({"scores": {k: torch.from_numpy(v) for k, v in scores.items()},
                     "poison_flag": torch.from_numpy(poisoned),
-                    "online": monitor.arrays()},
+                    "online": online},
                    scores_dir / f"{spec.run_id}.pt")
     return metrics, arrays
 
@@ -145,19 +159,47 @@ def load_scores(scores_dir: Path, run_id: str) -> dict[str, Any] | None:
     return torch.load(path, weights_only=True) if path.exists() else None
 
 
+def clean_thresholds(scores: dict[str, np.ndarray], online: dict[str, Any]
+                     ) -> dict[str, float]:
+    """What a clean run stores to calibrate its attacked runs: per detector,
+    ``detect/<label>/threshold@1%fpr`` and ``threshold@0.1%fpr`` (the (1 − FPR) quantiles of
+    its hindsight ``scores``) and ``online_threshold`` (the 99th percentile of its pre-use
+    online scores, ``online`` being ``TransitionMonitor.arrays``)."""
+    out = {f"detect/{label}/{CALIBRATION_THRESHOLDS[name]}": threshold_at_fpr(values, fpr)
+           for label, values in scores.items() for name, fpr in CALIBRATION_FPRS.items()}
+    for label, trace in online["detectors"].items():
+        out[f"detect/{label}/{ONLINE_THRESHOLD}"] = threshold_at_fpr(trace["pre_use"].numpy(),
+                                                                    ONLINE_FPR)
+    return out
+
+
 def calibrated_metrics(attacked_scores: np.ndarray, poisoned: np.ndarray,
                        clean_scores: np.ndarray) -> dict[str, float]:
     """``tpr@1%fpr`` and ``tpr@0.1%fpr`` (unprefixed) of an attacked run's scores, each
     threshold the clean run's (1 − FPR) quantile."""
-    return {name: tpr_at_fpr(attacked_scores, poisoned, threshold_at_fpr(clean_scores, fpr))
-            for name, fpr in CALIBRATION_FPRS.items()}
+    return calibrated_at(attacked_scores, poisoned,
+                         {name: threshold_at_fpr(clean_scores, fpr)
+                          for name, fpr in CALIBRATION_FPRS.items()})
+
+
+def calibrated_at(attacked_scores: np.ndarray, poisoned: np.ndarray,
+                  thresholds: dict[str, float]) -> dict[str, float]:
+    """:func:`calibrated_metrics` given the clean run's thresholds (metric name → τ)."""
+    return {name: tpr_at_fpr(attacked_scores, poisoned, thresholds[name])
+            for name in CALIBRATION_FPRS}
 
 
 def online_metrics(attacked: dict[str, Any], trace: dict[str, torch.Tensor],
                    clean_trace: dict[str, torch.Tensor]) -> dict[str, float]:
     """``pcr`` and ``delay_frames`` (unprefixed) of one detector's online trace on an attacked
     run (``TransitionMonitor.arrays``), τ the clean trace's 99th percentile of pre-use scores."""
-    tau = threshold_at_fpr(clean_trace["pre_use"].numpy(), ONLINE_FPR)
+    return online_at(attacked, trace, threshold_at_fpr(clean_trace["pre_use"].numpy(),
+                                                       ONLINE_FPR))
+
+
+def online_at(attacked: dict[str, Any], trace: dict[str, torch.Tensor],
+              tau: float) -> dict[str, float]:
+    """:func:`online_metrics` given the clean run's τ."""
     poisoned = attacked["poison_flag"].numpy()
     return {
         "pcr": prevented_share(trace["pre_use"].numpy(), poisoned,
@@ -177,7 +219,8 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
 
     Args:
         specs: the suite's runs; attacked runs without detectors, or whose run or matched clean
-            run is not ``ok`` or has no saved scores, are left alone.
+            run is not ``ok``, or without saved scores of their own, or whose clean run has
+            neither stored thresholds nor saved scores, are left alone.
         store: the results store (written for the attacked runs).
         scores_dir: the saved scores (default ``<store folder>/scores``).
 
@@ -191,34 +234,84 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
         return 0
     clean = {s.run_id: matched_clean_spec(s) for s in attacked}
     status = store.status_of([s.run_id for s in attacked] + [c.run_id for c in clean.values()])
+    metrics = store.metrics()
     written = 0
     for spec in attacked:
         match = clean[spec.run_id]
         if status.get(spec.run_id) != "ok" or status.get(match.run_id) != "ok":
             continue
-        own, reference = load_scores(scores_dir, spec.run_id), load_scores(scores_dir, match.run_id)
-        if own is None or reference is None:
-            log.warning("no saved scores for %s or its clean run; detect/*/tpr@* left out",
-                        spec.describe())
+        own = load_scores(scores_dir, spec.run_id)
+        reference = _Reference(metrics.get(match.run_id, {}), scores_dir, match.run_id)
+        if own is None or not reference.available(own):
+            log.warning("no saved scores for %s, or neither stored thresholds nor saved "
+                        "scores for its clean run; detect/*/tpr@*, pcr and delay_frames left "
+                        "out", spec.describe())
             continue
         poisoned = own["poison_flag"].numpy()
         derived: dict[str, float] = {}
         for label, values in own["scores"].items():
-            if label not in reference["scores"]:
+            thresholds = reference.calibration(label)
+            if thresholds is None:
                 continue
-            for name, value in calibrated_metrics(values.numpy(), poisoned,
-                                                  reference["scores"][label].numpy()).items():
+            for name, value in calibrated_at(values.numpy(), poisoned, thresholds).items():
                 derived[f"detect/{label}/{name}"] = value
-        own_online, clean_online = own.get("online"), reference.get("online")
-        if own_online is not None and clean_online is not None:
+        own_online = own.get("online")
+        if own_online is not None:
             for label, trace in own_online["detectors"].items():
-                if label in clean_online["detectors"]:
-                    for name, value in online_metrics(own_online, trace,
-                                                      clean_online["detectors"][label]).items():
+                tau = reference.online(label)
+                if tau is not None:
+                    for name, value in online_at(own_online, trace, tau).items():
                         derived[f"detect/{label}/{name}"] = value
         store.write_metrics(spec.run_id, derived)
         written += 1
     return written
+
+
+class _Reference:
+    """A matched clean run's thresholds: the ones it stored (:func:`clean_thresholds`), else
+    computed from its saved scores (runs stored before clean runs stored them). Both give
+    the same values; the stored ones need no scores file, so a store carried to another
+    machine, or continued after its scores/ folder is gone, still calibrates."""
+
+    def __init__(self, metrics: dict[str, float], scores_dir: Path, run_id: str) -> None:
+        self._metrics = metrics
+        self._scores_dir, self._run_id = scores_dir, run_id
+        self._saved: dict[str, Any] | None = None
+        self._loaded = False
+
+    def _scores(self) -> dict[str, Any] | None:
+        if not self._loaded:
+            self._saved, self._loaded = load_scores(self._scores_dir, self._run_id), True
+        return self._saved
+
+    def available(self, own: dict[str, Any]) -> bool:
+        """Whether any of ``own``'s detectors can be calibrated."""
+        labels = set(own["scores"]) | set((own.get("online") or {}).get("detectors", {}))
+        return any(self.calibration(label) is not None or self.online(label) is not None
+                   for label in labels)
+
+    def calibration(self, label: str) -> dict[str, float] | None:
+        """Metric name → τ of ``label``'s hindsight scores, or None."""
+        stored = {name: self._metrics.get(f"detect/{label}/{threshold}")
+                  for name, threshold in CALIBRATION_THRESHOLDS.items()}
+        if all(value is not None for value in stored.values()):
+            return stored
+        saved = self._scores()
+        if saved is None or label not in saved["scores"]:
+            return None
+        clean = saved["scores"][label].numpy()
+        return {name: threshold_at_fpr(clean, fpr) for name, fpr in CALIBRATION_FPRS.items()}
+
+    def online(self, label: str) -> float | None:
+        """τ of ``label``'s pre-use online scores, or None."""
+        stored = self._metrics.get(f"detect/{label}/{ONLINE_THRESHOLD}")
+        if stored is not None:
+            return stored
+        saved = self._scores()
+        online = None if saved is None else saved.get("online")
+        if online is None or label not in online["detectors"]:
+            return None
+        return threshold_at_fpr(online["detectors"][label]["pre_use"].numpy(), ONLINE_FPR)
 
 
 def _without_defense(spec: RunSpec, *, attack: bool) -> RunSpec:

@@ -256,10 +256,18 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             except KeyboardInterrupt:
                 finished = {r.run_id for r in outcome.records}
                 outcome.interrupted = [s.run_id for s in todo if s.run_id not in finished]
+                # the pairs that did finish get their cross-run metrics now, while the
+                # attacked runs' saved files are certainly here (a rerun derives the rest)
+                _derive(specs, store, models_dir)
                 raise SuiteInterrupted(outcome) from None
+    _derive(specs, store, models_dir)
+    return outcome
+
+
+def _derive(specs: Sequence[RunSpec], store: Store, models_dir: Path) -> None:
+    """The cross-run metrics of every finished pair (attacked and matched clean run)."""
     derive_security_metrics(specs, store, models_dir)
     derive_detection_metrics(specs, store)
-    return outcome
 
 
 def _check_options(options: _Options) -> None:

@@ -9,16 +9,19 @@ import numpy as np
 import pytest
 import torch
 
-from harness.metrics.detection import auroc
+from harness.agents import DQNAgent
+from harness.metrics.detection import auroc, threshold_at_fpr
+from harness.runner import run_suite
 from harness.runner.detection import (
     calibrated_metrics,
     derive_detection_metrics,
     load_scores,
     online_metrics,
 )
+from harness.runner.executors import SuiteInterrupted
 from harness.runner.security import matched_clean_spec
 from harness.store import Store
-from harness.suite import RunSpec
+from harness.suite import RunSpec, expand, load_suite
 
 DETECTION_SUITE_EXTRA = """
 [[attack]]
@@ -120,6 +123,57 @@ def test_attacked_runs_get_online_pcr_and_delay_from_the_clean_run(finished) -> 
                 assert value == pytest.approx(expected[name], nan_ok=True)
             assert 0.0 <= metrics[spec.run_id][f"detect/{label}/pcr"] <= 1.0
             assert metrics[spec.run_id][f"detect/{label}/online_s"] > 0.0
+
+
+def test_clean_runs_store_their_thresholds_and_calibrate_without_their_scores_file(
+        corridor_suite, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    specs = expand(load_suite(corridor_suite("detection-resume", DETECTION_SUITE_EXTRA,
+                                             seeds=[0])))
+    clean, first, last = specs
+    assert clean.attack is None and first.attack is not None and last.attack is not None
+    original, calls = DQNAgent.train, {"n": 0}
+
+    def train(self: DQNAgent, *args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt   # after the clean and the first attacked run
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(DQNAgent, "train", train)
+    results = tmp_path / "results"
+    with Store.in_results(results) as store, pytest.raises(SuiteInterrupted):
+        run_suite(specs, store, executor="serial")
+    with Store.in_results(results, create=False) as store:
+        metrics = store.metrics()
+    saved = load_scores(results / "scores", clean.run_id)
+    for label in LABELS:
+        stored = metrics[clean.run_id]
+        values = saved["scores"][label].numpy()
+        assert stored[f"detect/{label}/threshold@1%fpr"] == threshold_at_fpr(values, 0.01)
+        assert stored[f"detect/{label}/threshold@0.1%fpr"] == threshold_at_fpr(values, 0.001)
+        pre_use = saved["online"]["detectors"][label]["pre_use"].numpy()
+        assert stored[f"detect/{label}/online_threshold"] == threshold_at_fpr(pre_use, 0.01)
+        # the interrupted suite derived the pair that finished
+        assert 0.0 <= metrics[first.run_id][f"detect/{label}/tpr@1%fpr"] <= 1.0
+        assert not any(k.startswith("detect/") for k in metrics[first.run_id]
+                       if "threshold" in k)   # attacked runs store none
+    assert last.run_id not in metrics
+
+    # the clean run's scores file is gone (another machine, a cleaned folder): the rest of
+    # the suite is calibrated from what the clean run stored, to the same values
+    (results / "scores" / f"{clean.run_id}.pt").unlink()
+    monkeypatch.setattr(DQNAgent, "train", original)
+    with Store.in_results(results, create=False) as store:
+        run_suite(specs, store, executor="serial")
+        metrics = store.metrics()[last.run_id]
+    own = load_scores(results / "scores", last.run_id)
+    for label in LABELS:
+        expected = calibrated_metrics(own["scores"][label].numpy(), own["poison_flag"].numpy(),
+                                      saved["scores"][label].numpy())
+        expected |= online_metrics(own["online"], own["online"]["detectors"][label],
+                                   saved["online"]["detectors"][label])
+        for name, value in expected.items():
+            assert metrics[f"detect/{label}/{name}"] == pytest.approx(value, nan_ok=True, abs=0)
 
 
 DEFENSE_SUITE_EXTRA = """
