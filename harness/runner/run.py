@@ -118,6 +118,21 @@ def denormals_flushed() -> bool:
     return bool((torch.tensor([1e-39], dtype=torch.float32) * 1.0).item() == 0.0)
 
 
+def cpu_facts() -> dict[str, object]:
+    """What tells hosts apart when a run does not repeat bit for bit on another one (README
+    "Measured"): the CPU model, the vector instructions torch's kernels use, and numpy's
+    version (numpy is not pinned)."""
+    model = platform.processor() or None
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
+            model = next((line.split(":", 1)[1].strip() for line in cpuinfo
+                          if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return {"model": model, "torch_capability": torch.backends.cpu.get_cpu_capability(),
+            "numpy": np.__version__}
+
+
 def provenance(checkpointer: Checkpointer | None = None, *,
                numerics: bool = True) -> dict[str, object]:
     """Versions and machine facts stored with every run, and the frame a resumed run
@@ -126,7 +141,7 @@ def provenance(checkpointer: Checkpointer | None = None, *,
     False and gets ``recorded_by = "driver"`` instead of them."""
     facts: dict[str, object] = {
         "versions": package_versions(), "python": platform.python_version(),
-        "platform": platform.platform()}
+        "platform": platform.platform(), "cpu": cpu_facts()}
     if numerics:
         facts["torch_threads"] = torch.get_num_threads()
         facts["flush_denormal"] = denormals_flushed()

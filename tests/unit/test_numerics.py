@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -40,3 +41,12 @@ def test_a_failed_record_by_the_driver_claims_no_numeric_mode(tiny_suite) -> Non
     assert facts["versions"] and facts["python"] and facts["platform"]
     # the process that ran the run knows its mode
     assert provenance()["flush_denormal"] is False and "recorded_by" not in provenance()
+
+
+def test_provenance_names_the_host_cpu_and_numpy() -> None:
+    cpu = provenance()["cpu"]
+    assert cpu["torch_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert cpu["torch_capability"] in {"DEFAULT", "AVX2", "AVX512", "NO AVX", "ZVECTOR",
+                                       "VSX", "SVE256", "SVE128", "SVE512"}
+    assert cpu["numpy"] == np.__version__
+    assert cpu["model"] is None or (isinstance(cpu["model"], str) and cpu["model"])
