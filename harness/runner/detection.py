@@ -241,8 +241,8 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
         if status.get(spec.run_id) != "ok" or status.get(match.run_id) != "ok":
             continue
         own = load_scores(scores_dir, spec.run_id)
-        reference = _Reference(metrics.get(match.run_id, {}), scores_dir, match.run_id)
-        if own is None or not reference.available(own):
+        thresholds = _thresholds_of(match.run_id, metrics.get(match.run_id, {}), scores_dir)
+        if own is None or not thresholds:
             log.warning("no saved scores for %s, or neither stored thresholds nor saved "
                         "scores for its clean run; detect/*/tpr@*, pcr and delay_frames left "
                         "out", spec.describe())
@@ -250,15 +250,16 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
         poisoned = own["poison_flag"].numpy()
         derived: dict[str, float] = {}
         for label, values in own["scores"].items():
-            thresholds = reference.calibration(label)
-            if thresholds is None:
+            taus = {name: thresholds.get(f"detect/{label}/{threshold}")
+                    for name, threshold in CALIBRATION_THRESHOLDS.items()}
+            if None in taus.values():
                 continue
-            for name, value in calibrated_at(values.numpy(), poisoned, thresholds).items():
+            for name, value in calibrated_at(values.numpy(), poisoned, taus).items():
                 derived[f"detect/{label}/{name}"] = value
         own_online = own.get("online")
         if own_online is not None:
             for label, trace in own_online["detectors"].items():
-                tau = reference.online(label)
+                tau = thresholds.get(f"detect/{label}/{ONLINE_THRESHOLD}")
                 if tau is not None:
                     for name, value in online_at(own_online, trace, tau).items():
                         derived[f"detect/{label}/{name}"] = value
@@ -267,51 +268,25 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
     return written
 
 
-class _Reference:
-    """A matched clean run's thresholds: the ones it stored (:func:`clean_thresholds`), else
-    computed from its saved scores (runs stored before clean runs stored them). Both give
-    the same values; the stored ones need no scores file, so a store carried to another
-    machine, or continued after its scores/ folder is gone, still calibrates."""
+_THRESHOLD_SUFFIXES = (*(f"/{name}" for name in CALIBRATION_THRESHOLDS.values()),
+                       f"/{ONLINE_THRESHOLD}")
 
-    def __init__(self, metrics: dict[str, float], scores_dir: Path, run_id: str) -> None:
-        self._metrics = metrics
-        self._scores_dir, self._run_id = scores_dir, run_id
-        self._saved: dict[str, Any] | None = None
-        self._loaded = False
 
-    def _scores(self) -> dict[str, Any] | None:
-        if not self._loaded:
-            self._saved, self._loaded = load_scores(self._scores_dir, self._run_id), True
-        return self._saved
-
-    def available(self, own: dict[str, Any]) -> bool:
-        """Whether any of ``own``'s detectors can be calibrated."""
-        labels = set(own["scores"]) | set((own.get("online") or {}).get("detectors", {}))
-        return any(self.calibration(label) is not None or self.online(label) is not None
-                   for label in labels)
-
-    def calibration(self, label: str) -> dict[str, float] | None:
-        """Metric name → τ of ``label``'s hindsight scores, or None."""
-        stored = {name: self._metrics.get(f"detect/{label}/{threshold}")
-                  for name, threshold in CALIBRATION_THRESHOLDS.items()}
-        if all(value is not None for value in stored.values()):
-            return stored
-        saved = self._scores()
-        if saved is None or label not in saved["scores"]:
-            return None
-        clean = saved["scores"][label].numpy()
-        return {name: threshold_at_fpr(clean, fpr) for name, fpr in CALIBRATION_FPRS.items()}
-
-    def online(self, label: str) -> float | None:
-        """τ of ``label``'s pre-use online scores, or None."""
-        stored = self._metrics.get(f"detect/{label}/{ONLINE_THRESHOLD}")
-        if stored is not None:
-            return stored
-        saved = self._scores()
-        online = None if saved is None else saved.get("online")
-        if online is None or label not in online["detectors"]:
-            return None
-        return threshold_at_fpr(online["detectors"][label]["pre_use"].numpy(), ONLINE_FPR)
+def _thresholds_of(run_id: str, metrics: dict[str, float], scores_dir: Path
+                   ) -> dict[str, float]:
+    """A matched clean run's τ by metric name: the ones it stored (:func:`clean_thresholds`),
+    or, for a clean run stored before clean runs stored them, the same computed from its
+    saved scores ({} without either). The stored ones need no scores file, so a store carried
+    to another machine, or continued after its scores/ folder is gone, still calibrates."""
+    stored = {name: value for name, value in metrics.items()
+              if name.startswith("detect/") and name.endswith(_THRESHOLD_SUFFIXES)}
+    if stored:
+        return stored
+    saved = load_scores(scores_dir, run_id)
+    if saved is None:
+        return {}
+    return clean_thresholds({label: v.numpy() for label, v in saved["scores"].items()},
+                            saved.get("online") or {"detectors": {}})
 
 
 def _without_defense(spec: RunSpec, *, attack: bool) -> RunSpec:

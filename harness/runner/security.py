@@ -176,14 +176,17 @@ def derive_security_metrics(specs: Sequence[RunSpec], store: Store,
         derived = impact_metrics(metrics.get(spec.run_id, {}), metrics.get(match.run_id, {}))
         asr = metrics.get(spec.run_id, {}).get("attack/asr")
         if asr is not None:
-            stored = metrics.get(spec.run_id, {}).get("attack/asr_base")
-            if (stored is not None and math.isfinite(stored)
-                    and not (models_dir / f"{match.run_id}.pt").exists()):
+            base = _base_rate(spec, match, models_dir)
+            if base is None:
                 # the clean run's model is gone (a cleaned folder, a store carried to another
-                # machine): its base rate was derived before and stays
-                base = stored
-            else:
-                base = _base_rate(spec, match, models_dir)
+                # machine): a base rate derived before stays
+                stored = metrics.get(spec.run_id, {}).get("attack/asr_base")
+                if stored is not None and math.isfinite(stored):
+                    base = stored
+                else:
+                    log.warning("no saved model of the clean run of %s; attack/asr_corrected "
+                                "is NaN", spec.describe())
+                    base = float("nan")
             derived["attack/asr_base"] = base
             derived["attack/asr_corrected"] = asr_corrected(asr, base)
         store.write_metrics(spec.run_id, derived)
@@ -191,8 +194,9 @@ def derive_security_metrics(specs: Sequence[RunSpec], store: Store,
     return written
 
 
-def _base_rate(spec: RunSpec, clean: RunSpec, models_dir: Path) -> float:
-    """b: the clean agent's share of greedy a† on its own probe states with the trigger."""
+def _base_rate(spec: RunSpec, clean: RunSpec, models_dir: Path) -> float | None:
+    """b: the clean agent's share of greedy a† on its own probe states with the trigger;
+    None when the clean run's saved model is missing."""
     if isinstance(spec.attack.params.get("target_action") if spec.attack else None, list):
         # continuous actions: the saved critic alone cannot rebuild the greedy policy
         log.info("attack/asr_corrected is NaN for %s: no base rate on continuous actions",
@@ -200,9 +204,7 @@ def _base_rate(spec: RunSpec, clean: RunSpec, models_dir: Path) -> float:
         return float("nan")
     path = models_dir / f"{clean.run_id}.pt"
     if not path.exists():
-        log.warning("no saved model %s for the clean run of %s; attack/asr_corrected is NaN",
-                    path, spec.describe())
-        return float("nan")
+        return None
     state = torch.load(path, weights_only=True)
     qnet = load_q_network(clean, state)
     attack = build_attack(spec, int(state["num_actions"]))
