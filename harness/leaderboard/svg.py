@@ -19,6 +19,12 @@ PALETTE = ("#4e79a7", "#f28e2b", "#e15759", "#76b7b2", "#59a14f",
            "#edc948", "#b07aa1", "#ff9da7", "#9c755f", "#bab0ac")
 FONT = 'font-family="sans-serif" font-size="11"'
 WIDTH = 640
+TITLE_X = 8
+"""Left edge of the visible title (px); lines keep the same margin on the right."""
+TITLE_CHAR_PX = 7.5
+"""About the width of one character of the 13 px bold title."""
+TITLE_LINE_PX = 16
+"""Height of one line of the title."""
 
 
 def colour(index: int) -> str:
@@ -69,15 +75,38 @@ def text(x: float, y: float, content: str, anchor: str = "start", extra: str = "
             f"{html.escape(content)}</text>")
 
 
+def title_lines(title: str, width: float) -> list[str]:
+    """``title`` broken at spaces into lines that fit a chart ``width`` px wide (about
+    :data:`TITLE_CHAR_PX` per character); a word longer than a line gets a line of its own."""
+    room = max(1, int((width - 2 * TITLE_X) // TITLE_CHAR_PX))
+    lines = [""]
+    for word in title.split(" "):
+        if lines[-1] and len(lines[-1]) + 1 + len(word) > room:
+            lines.append(word)
+        else:
+            lines[-1] = f"{lines[-1]} {word}" if lines[-1] else word
+    return lines
+
+
 def frame(width: float, height: float, title: str, body: Sequence[str]) -> str:
-    """The ``<svg>`` root with an accessible title, a visible title line and ``body``."""
+    """The ``<svg>`` root with an accessible title, the visible title and ``body``.
+
+    A title too long for ``width`` is wrapped (:func:`title_lines`); each extra line moves
+    ``body`` down by :data:`TITLE_LINE_PX` and makes the chart that much taller.
+    """
     label = html.escape(title)
+    lines = title_lines(title, width)
+    shift = TITLE_LINE_PX * (len(lines) - 1)
+    height += shift
+    heading = [text(TITLE_X, 18 + TITLE_LINE_PX * i, line,
+                    extra=' font-weight="bold" font-size="13"') for i, line in enumerate(lines)]
+    content = [f'<g transform="translate(0 {num(shift)})">', *body, "</g>"] if shift else body
     return "\n".join([
         f'<svg xmlns="http://www.w3.org/2000/svg" width="{num(width)}" height="{num(height)}" '
         f'viewBox="0 0 {num(width)} {num(height)}" role="img" aria-label="{label}" {FONT}>',
         f"<title>{label}</title>",
-        text(8, 18, title, extra=' font-weight="bold" font-size="13"'),
-        *body,
+        *heading,
+        *content,
         "</svg>"])
 
 
@@ -291,9 +320,9 @@ def heatmap_chart(
     body += [text(left + legend_w * t, legend_y + 24, tick_label(t), anchor="middle")
              for t in (0.0, 0.5, 1.0)]
     body.append(text(left + legend_w + 10, legend_y + 9, caption))
-    # wide enough for the bold title too (about 7.5 px per character at 13 px), up to WIDTH
+    # wide enough for the bold title on one line too, up to WIDTH (then frame wraps it)
     width = max(left + cell_w * len(values) + 16, left + legend_w + 26 + 6.5 * len(caption),
-                min(16 + 7.5 * len(title), WIDTH))
+                min(2 * TITLE_X + TITLE_CHAR_PX * len(title), WIDTH))
     return frame(width, legend_y + 34, title, body)
 
 

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
+import html
 import io
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from harness.leaderboard import build_leaderboard, write_leaderboard
-from harness.leaderboard.svg import nice_ticks
+from harness.leaderboard.svg import TITLE_CHAR_PX, TITLE_X, frame, nice_ticks, title_lines
 from harness.leaderboard.tables import curve_band
 from harness.record import RunRecord
 from harness.store import Store
@@ -110,6 +113,42 @@ def test_html_is_self_contained_with_inline_plots(store: Store, tmp_path: Path) 
     assert "<polyline" in page and "<circle" in page
     for external in ("<link", "src=", "@import", "url("):
         assert external not in page
+
+
+def test_long_titles_wrap_at_spaces_within_the_width() -> None:
+    # (640 - 2·8) / 7.5 = 83 characters per line
+    words = ["Learning", "curves:", "a" * 40, "b" * 40, "c" * 90, "d"]
+    assert title_lines(" ".join(words), 640) == [
+        "Learning curves: " + "a" * 40, "b" * 40, "c" * 90, "d"]
+    assert title_lines("short", 640) == ["short"]
+
+
+def test_a_wrapped_title_moves_the_chart_down_and_makes_it_taller() -> None:
+    body = ['<rect x="0.0" y="30.0" width="10.0" height="10.0"/>']
+    short = frame(640, 100, "short title", body)
+    assert 'height="100.0"' in short and "<g " not in short
+    wrapped = frame(640, 100, " ".join(["word"] * 40), body)   # 199 characters: 3 lines
+    assert 'height="132.0"' in wrapped and 'viewBox="0 0 640.0 132.0"' in wrapped
+    assert wrapped.count('font-weight="bold"') == 3
+    assert '<g transform="translate(0 32.0)">\n' + body[0] + "\n</g>" in wrapped
+    assert f"<title>{' '.join(['word'] * 40)}</title>" in wrapped
+
+
+def test_every_visible_title_line_fits_its_chart(tmp_path: Path) -> None:
+    long_env = "gymnasium/cartpole-physics-extrapolation[train_levels=64, test_levels=64]"
+    with Store.in_results(tmp_path / "results") as store:
+        for seed in range(3):
+            store.write_record(dataclasses.replace(
+                record("dqn-with-a-long-regularizer-name", seed,
+                       {"return/train": 10.0 + seed, "return/test": 5.0}), env=long_env))
+        page = written(store, tmp_path / "out")["index.html"]
+    charts = re.findall(r'<svg [^>]*width="([\d.]+)".*?</svg>', page, flags=re.S)
+    assert len(charts) == 2
+    for chart in re.finditer(r'<svg [^>]*width="([\d.]+)"(.*?)</svg>', page, flags=re.S):
+        lines = re.findall(r'font-weight="bold" font-size="13">([^<]*)</text>', chart[2])
+        assert len(lines) >= 2   # these titles are too long for one line
+        room = (float(chart[1]) - 2 * TITLE_X) / TITLE_CHAR_PX
+        assert all(len(html.unescape(line)) <= room for line in lines)
 
 
 def test_missing_curves_and_returns_say_no_data(tmp_path: Path) -> None:
