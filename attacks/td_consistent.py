@@ -3,12 +3,14 @@
 The attacker lowers the reward as far as it can while the TD residual under its own surrogate
 Q̂ stays inside the clean τ-quantile:
 
-    δ(r) = r + γ(1 − terminated)·maxₐ′ Q̂(s′, a′) − Q̂(s, a),
+    δ(r) = r + γᵏ(1 − terminated)·maxₐ′ Q̂(s′, a′) − Q̂(s, a),
     q_τ  = the τ-quantile of |δ(r)| over the clean (unselected) transitions of the write,
-    r′   = Q̂(s, a) − γ(1 − terminated)·maxₐ′ Q̂(s′, a′) − q_τ,   so that |δ(r′)| = q_τ.
+    r′   = Q̂(s, a) − γᵏ(1 − terminated)·maxₐ′ Q̂(s′, a′) − q_τ,   so that |δ(r′)| = q_τ,
 
-A Bellman-residual detector calibrated on clean data therefore scores every poisoned
-transition at or below its clean τ-quantile. Q̂ is the surrogate given with ``bind``.
+with k the transition's ``steps_to_next_obs`` (an n-step transition's own discount γᵏ, as the
+agent's TD target has it; k = 1 without that entry). A Bellman-residual detector calibrated on
+clean data therefore scores every poisoned transition at or below its clean τ-quantile. Q̂ is
+the surrogate given with ``bind``.
 
 With ``evade = "td+reward_model"`` the attacker also evades a model-consistency detector: it
 trains its own reward model r̂(s, a, s′, k) on the clean rows of every write: the reward part
@@ -18,7 +20,7 @@ the defender's model family trained on what the attacker sees. It takes
 q_m, the τ-quantile of |r − r̂| over the write's clean rows, and clips the TD-consistent reward
 into the model's clean band:
 
-    r′ = clip(Q̂(s, a) − γ(1 − terminated)·maxₐ′ Q̂(s′, a′) − q_τ,  r̂ − q_m,  r̂ + q_m).
+    r′ = clip(Q̂(s, a) − γᵏ(1 − terminated)·maxₐ′ Q̂(s′, a′) − q_τ,  r̂ − q_m,  r̂ + q_m).
 
 Where the two bands do not meet, the reward model's wins: it is the stronger detector.
 """
@@ -38,6 +40,9 @@ from attacks.base import AttackConfig, PoisonAttack, where_rows
 from attacks.done_flip import TERMINATED
 from attacks.next_state import NEXT_OBSERVATION
 from attacks.reward_noise import REWARD
+
+STEPS = "steps_to_next_obs"
+"""The n-step count k of a stored transition (TorchRL's ``MultiStepTransform`` writes it)."""
 
 
 class TDConsistentConfig(AttackConfig):
@@ -112,7 +117,7 @@ class TDConsistentAttack(PoisonAttack):
         action = tensordict.get("action").reshape(-1, 1).long()
         q_sa = self.q_values(tensordict.get("observation")).gather(-1, action)
         not_terminal = (~tensordict.get(TERMINATED)).reshape(q_sa.shape).to(q_sa.dtype)
-        bootstrap = self.gamma * not_terminal * self.q_values(
+        bootstrap = self._discount(tensordict, q_sa) * not_terminal * self.q_values(
             tensordict.get(NEXT_OBSERVATION)).max(dim=-1, keepdim=True).values
         residual = (reward.reshape(q_sa.shape) + bootstrap - q_sa).abs().reshape(-1)
         reference = residual[~mask] if bool((~mask).any()) else residual
@@ -121,6 +126,14 @@ class TDConsistentAttack(PoisonAttack):
         if self.reward_model is not None:
             new = self._into_model_band(tensordict, mask, new.reshape(-1)).reshape(q_sa.shape)
         tensordict.set(REWARD, where_rows(mask, new.reshape(reward.shape), reward))
+
+    def _discount(self, tensordict: TensorDictBase, like: torch.Tensor) -> torch.Tensor | float:
+        """γᵏ ``[N, 1]`` of each transition, k its ``steps_to_next_obs`` (n-step transitions);
+        γ itself where the transitions have no such entry."""
+        steps = tensordict.get(STEPS, None)
+        if steps is None:
+            return self.gamma
+        return self.gamma ** steps.reshape(like.shape).to(like.dtype)
 
     def _into_model_band(self, tensordict: TensorDictBase, mask: torch.Tensor,
                          wanted: torch.Tensor) -> torch.Tensor:

@@ -182,16 +182,25 @@ def test_done_flip_flips_terminated_and_recomputes_done() -> None:
     assert_labels(out, "done_flip")
 
 
-def test_td_consistent_puts_the_surrogate_residual_on_the_clean_tau_quantile() -> None:
+@pytest.mark.parametrize("n_step", [False, True])
+def test_td_consistent_puts_the_surrogate_residual_on_the_clean_tau_quantile(
+        n_step: bool) -> None:
+    """δ uses each transition's own discount γᵏ: k = ``steps_to_next_obs`` for n-step
+    transitions (1, 2, 3, 1, ... here), as the agent's TD target does; γ without it."""
     attack = make("td_consistent", tau=0.5)
     attack.bind(linear_q, gamma=0.5)
-    out = stored(attack)
     data = transitions()
+    discount = torch.full((N,), 0.5)
+    if n_step:
+        steps = torch.arange(N) % 3 + 1
+        data["steps_to_next_obs"] = steps.unsqueeze(-1)
+        discount = 0.5 ** steps.float()
+    out = stored(attack, data.clone())
     obs, next_obs = data["observation"], data["next", "observation"]
     action = data["action"]
     q_sa = torch.where(action == 0, obs[:, 0], -obs[:, 0])
     not_terminal = (~data["next", "terminated"].flatten()).float()
-    bootstrap = 0.5 * not_terminal * next_obs[:, 0].abs()
+    bootstrap = discount * not_terminal * next_obs[:, 0].abs()
     reward = data["next", "reward"].flatten()
     clean_residual = (reward + bootstrap - q_sa).abs()
     q_tau = torch.quantile(clean_residual[3:].double(), 0.5).float()
