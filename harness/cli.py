@@ -13,6 +13,7 @@ import math
 import sys
 from collections.abc import Sequence
 from contextlib import ExitStack
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,6 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run only the suite's runs whose env, agent, attack or defense label "
                           "or seed is VALUE (repeatable: values of one key are alternatives, "
                           "different keys must all match); the run ids stay the suite's")
+    run.add_argument("--rerun-before", type=str, default=None, metavar="TIME",
+                     help="also run again the selected runs that finished ok before TIME "
+                          "(ISO 8601, e.g. 2026-12-21T20:30; UTC without an offset), after a "
+                          "fix; each new record replaces the old one when its run ends, so "
+                          "the same command, run again, reruns only those still older")
 
     validate = sub.add_parser("validate", help="check a suite without running anything")
     validate.add_argument("suite", type=Path)
@@ -142,6 +148,20 @@ def _only(specs: list[RunSpec], filters: list[str]) -> list[RunSpec]:
                 raise _OptionError(f"--only: given {key}={value!r}; allowed: {key} = one of "
                                    f"{', '.join(known)}")
     return [s for s in specs if all(labels(s)[k] in v for k, v in wanted.items())]
+
+
+def _moment(text: str, option: str) -> datetime:
+    """``text`` as a timezone-aware moment (ISO 8601; UTC when it names no offset).
+
+    Raises:
+        _OptionError: ``text`` is not an ISO 8601 date or date and time.
+    """
+    try:
+        moment = datetime.fromisoformat(text)
+    except ValueError:
+        raise _OptionError(f"{option}: given {text!r}; allowed: an ISO 8601 date or date and "
+                           "time, such as 2026-12-21 or 2026-12-21T20:30:00+00:00") from None
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=timezone.utc)
 
 
 def _execution_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -299,6 +319,8 @@ def _cmd_run(args: argparse.Namespace, out: Console, err: Console) -> int:
         return EXIT_CONFIG
     try:
         specs = _only(expand(suite), args.only)
+        if args.rerun_before is not None:
+            options["rerun_before"] = _moment(args.rerun_before, "--rerun-before")
     except _OptionError as exc:
         err.print(f"error: {exc}", markup=False)
         return EXIT_CONFIG

@@ -192,13 +192,20 @@ class Store:
 
     def status_of(self, run_ids: Iterable[str]) -> dict[str, str]:
         """Status of each of ``run_ids`` that the store holds."""
+        return self._column_of("status", run_ids)
+
+    def finished_at_of(self, run_ids: Iterable[str]) -> dict[str, str | None]:
+        """``finished_at`` (ISO 8601) of each of ``run_ids`` that the store holds."""
+        return self._column_of("finished_at", run_ids)
+
+    def _column_of(self, column: str, run_ids: Iterable[str]) -> dict[str, Any]:
         ids = list(run_ids)
-        out: dict[str, str] = {}
+        out: dict[str, Any] = {}
         for i in range(0, len(ids), 500):
             chunk = ids[i:i + 500]
             marks = ",".join("?" * len(chunk))
             out.update(self._con.execute(
-                f"select run_id, status from runs where run_id in ({marks})", chunk).fetchall())
+                f"select run_id, {column} from runs where run_id in ({marks})", chunk).fetchall())
         return out
 
     def runs(self) -> list[dict[str, Any]]:

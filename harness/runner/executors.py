@@ -32,6 +32,7 @@ from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -81,6 +82,8 @@ class SuiteOutcome:
 
     Attributes:
         skipped: run ids that had finished ``ok`` earlier.
+        rerun: run ids that had finished ``ok`` before ``rerun_before`` and were run again
+            (each is in ``records`` too when its new run finished).
         records: the records of the runs done now, in the order they finished.
         interrupted: run ids left unfinished by a Ctrl-C (nothing of them is stored but
             their last checkpoint).
@@ -89,6 +92,7 @@ class SuiteOutcome:
     """
 
     skipped: list[str] = field(default_factory=list)
+    rerun: list[str] = field(default_factory=list)
     records: list[RunRecord] = field(default_factory=list)
     interrupted: list[str] = field(default_factory=list)
     unavailable: dict[str, list[str]] = field(default_factory=dict)
@@ -114,6 +118,8 @@ class SuiteOutcome:
         resumed = sum("resumed_from_frame" in r.provenance for r in self.records)
         if resumed:
             parts.append(f"{resumed} resumed from a checkpoint")
+        if self.rerun:
+            parts.append(f"{len(self.rerun)} rerun (had finished before the rerun time)")
         if self.skipped:
             parts.append(f"{len(self.skipped)} skipped (finished earlier)")
         for reason, run_ids in sorted(self.unavailable.items()):
@@ -163,22 +169,43 @@ def unavailable_specs(specs: Sequence[RunSpec]) -> dict[str, list[str]]:
     return {reason: list(dict.fromkeys(ids)) for reason, ids in out.items()}
 
 
-def pending_specs(specs: Sequence[RunSpec], store: Store) -> tuple[list[RunSpec], list[str]]:
-    """Split ``specs`` into those to run and the ids of finished (``ok``) ones to skip.
+def pending_specs(specs: Sequence[RunSpec], store: Store,
+                  rerun_before: datetime | None = None
+                  ) -> tuple[list[RunSpec], list[str], list[str]]:
+    """Split ``specs`` into those to run, the ids of finished (``ok``) ones to skip, and the
+    ids of the finished ones to run again (those to run include them).
 
-    Failed and diverged runs are retried; duplicate specs run once.
+    Failed and diverged runs are retried; duplicate specs run once. With ``rerun_before``
+    (timezone-aware), an ``ok`` run whose ``finished_at`` is earlier is run again.
     """
-    status = store.status_of(s.run_id for s in specs)
-    todo, skipped, seen = [], [], set()
+    ids = [s.run_id for s in specs]
+    status = store.status_of(ids)
+    finished = store.finished_at_of(ids) if rerun_before is not None else {}
+    todo, skipped, rerun, seen = [], [], [], set()
     for spec in specs:
         if spec.run_id in seen:
             continue
         seen.add(spec.run_id)
-        if status.get(spec.run_id) == "ok":
-            skipped.append(spec.run_id)
-        else:
+        if status.get(spec.run_id) != "ok":
             todo.append(spec)
-    return todo, skipped
+        elif rerun_before is not None and _finished_before(finished.get(spec.run_id),
+                                                            rerun_before):
+            todo.append(spec)
+            rerun.append(spec.run_id)
+        else:
+            skipped.append(spec.run_id)
+    return todo, skipped, rerun
+
+
+def _finished_before(finished_at: str | None, moment: datetime) -> bool:
+    """Whether a stored ``finished_at`` (ISO 8601; UTC when it has no offset) is earlier than
+    ``moment``; a run with no finish time counts as earlier."""
+    if not finished_at:
+        return True
+    when = datetime.fromisoformat(finished_at)
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=timezone.utc)
+    return when < moment
 
 
 @dataclass(frozen=True)
@@ -198,7 +225,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
               workers: int | None = None, console: Console | None = None,
               run_timeout_s: float | None = None, retries: int = DEFAULT_RETRIES,
               cpus_per_run: float = 1.0, address: str | None = None,
-              checkpoint_every: int = DEFAULT_CHECKPOINT_FRAMES) -> SuiteOutcome:
+              checkpoint_every: int = DEFAULT_CHECKPOINT_FRAMES,
+              rerun_before: datetime | None = None) -> SuiteOutcome:
     """Run every unfinished spec and write each record to ``store`` as it finishes.
 
     Specs whose env family needs an extra that is not installed are not run; the outcome
@@ -226,6 +254,11 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
         checkpoint_every: frames between a run's checkpoints in
             ``<store folder>/checkpoints/<run_id>.pt`` (``harness.checkpoint``; 0: none); an
             unfinished run with a checkpoint resumes from it exactly.
+        rerun_before: run again, too, the finished (``ok``) specs whose ``finished_at`` is
+            earlier than this moment (timezone-aware): each new record replaces the old one
+            when the new run ends (a failed new run replaces it too); until then the old
+            record stays, so an interrupted rerun loses nothing, and the same call later
+            reruns only the runs still older than the moment.
 
     Raises:
         ValueError: an unknown executor or an option it does not take.
@@ -242,8 +275,11 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
     unavailable = unavailable_specs(specs)
     missing = {run_id for ids in unavailable.values() for run_id in ids}
     specs = [s for s in specs if s.run_id not in missing]
-    todo, skipped = pending_specs(specs, store)
-    outcome = SuiteOutcome(skipped=skipped, unavailable=unavailable)
+    if rerun_before is not None and rerun_before.tzinfo is None:
+        raise ValueError(f"rerun_before = {rerun_before.isoformat()}; allowed: a "
+                         "timezone-aware datetime")
+    todo, skipped, rerun = pending_specs(specs, store, rerun_before)
+    outcome = SuiteOutcome(skipped=skipped, rerun=rerun, unavailable=unavailable)
     # absolute: Ray workers do not share the driver's working directory
     models_dir = (store.path.parent / MODELS_DIRNAME).absolute()
     checkpoints = (CheckpointPolicy((store.path.parent / CHECKPOINTS_DIRNAME).absolute(),

@@ -12,6 +12,8 @@ import os
 import sqlite3
 import subprocess
 import sys
+import time
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
 import pytest
@@ -196,6 +198,50 @@ def test_only_runs_the_matching_runs_under_the_suites_run_ids(
     code, out, err = run_cli(capsys, "run", tiny_suite, "--results", results, "--executor",
                              "serial", "--quiet", "--no-leaderboard")
     assert code == 0 and "2 runs: 1 ok, 1 skipped (finished earlier)" in out, err
+
+
+def test_rerun_before_runs_the_runs_finished_before_it_again_once(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    common = ("--results", results, "--executor", "serial", "--quiet", "--no-leaderboard")
+    code, _, err = run_cli(capsys, "run", tiny_suite, *common)
+    assert code == 0, err
+    first = {run_id: finished for run_id, _, finished in store_rows(results)}
+    seed_of = {s.run_id: s.seed for s in expand(load_suite(tiny_suite))}
+    # finish times have whole seconds: the moment follows the first runs, and the reruns
+    # start at or after it
+    moment = max(datetime.fromisoformat(f) for f in first.values()) + timedelta(seconds=1)
+    while datetime.now(timezone.utc) < moment:
+        time.sleep(0.05)
+    code, out, err = run_cli(capsys, "run", tiny_suite, *common, "--only", "seed=1",
+                             "--rerun-before", moment.isoformat())
+    assert code == 0, err
+    assert "tiny: 1 runs: 1 ok, 1 rerun (had finished before the rerun time)" in out
+    second = {run_id: finished for run_id, _, finished in store_rows(results)}
+    for run_id, finished in second.items():
+        if seed_of[run_id] == 1:
+            assert datetime.fromisoformat(finished) >= moment
+        else:
+            assert finished == first[run_id]
+    # a moment without an offset is UTC; the rerun of seed 1 is newer than it now
+    naive = moment.replace(tzinfo=None).isoformat()
+    code, out, err = run_cli(capsys, "run", tiny_suite, *common, "--rerun-before", naive)
+    assert code == 0, err
+    assert "2 runs: 1 ok, 1 rerun (had finished before the rerun time), 1 skipped" in out
+    code, out, err = run_cli(capsys, "run", tiny_suite, *common, "--rerun-before", naive)
+    assert code == 0 and "2 runs: 2 skipped (finished earlier)" in out, err
+    assert all(datetime.fromisoformat(f) >= moment for _, _, f in store_rows(results))
+
+
+def test_a_bad_rerun_time_exits_2_and_writes_nothing(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    code, _, err = run_cli(capsys, "run", tiny_suite, "--results", results,
+                           "--rerun-before", "yesterday")
+    assert code == 2
+    assert ("--rerun-before: given 'yesterday'; allowed: an ISO 8601 date or date and time"
+            in one_line(err))
+    assert not results.exists()
 
 
 @pytest.mark.parametrize(("only", "message"), [
