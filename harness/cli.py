@@ -13,7 +13,7 @@ import math
 import sys
 from collections.abc import Sequence
 from contextlib import ExitStack
-from datetime import datetime, timezone
+from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -161,7 +161,9 @@ def _moment(text: str, option: str) -> datetime:
     except ValueError:
         raise _OptionError(f"{option}: given {text!r}; allowed: an ISO 8601 date or date and "
                            "time, such as 2026-12-21 or 2026-12-21T20:30:00+00:00") from None
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=timezone.utc)
+    from harness.runner.executors import as_utc
+
+    return as_utc(moment)
 
 
 def _execution_options(args: argparse.Namespace) -> dict[str, Any]:

@@ -197,15 +197,15 @@ def pending_specs(specs: Sequence[RunSpec], store: Store,
     return todo, skipped, rerun
 
 
+def as_utc(moment: datetime) -> datetime:
+    """``moment`` itself when it is timezone-aware, else the same wall time read as UTC."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=timezone.utc)
+
+
 def _finished_before(finished_at: str | None, moment: datetime) -> bool:
     """Whether a stored ``finished_at`` (ISO 8601; UTC when it has no offset) is earlier than
     ``moment``; a run with no finish time counts as earlier."""
-    if not finished_at:
-        return True
-    when = datetime.fromisoformat(finished_at)
-    if when.tzinfo is None:
-        when = when.replace(tzinfo=timezone.utc)
-    return when < moment
+    return not finished_at or as_utc(datetime.fromisoformat(finished_at)) < moment
 
 
 @dataclass(frozen=True)
@@ -272,12 +272,12 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             or checkpoint_every < 0:
         raise ValueError(f"checkpoint_every = {checkpoint_every!r}; allowed: frames >= 0 "
                          "(0: never)")
-    unavailable = unavailable_specs(specs)
-    missing = {run_id for ids in unavailable.values() for run_id in ids}
-    specs = [s for s in specs if s.run_id not in missing]
     if rerun_before is not None and rerun_before.tzinfo is None:
         raise ValueError(f"rerun_before = {rerun_before.isoformat()}; allowed: a "
                          "timezone-aware datetime")
+    unavailable = unavailable_specs(specs)
+    missing = {run_id for ids in unavailable.values() for run_id in ids}
+    specs = [s for s in specs if s.run_id not in missing]
     todo, skipped, rerun = pending_specs(specs, store, rerun_before)
     outcome = SuiteOutcome(skipped=skipped, rerun=rerun, unavailable=unavailable)
     # absolute: Ray workers do not share the driver's working directory
