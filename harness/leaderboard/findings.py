@@ -64,6 +64,13 @@ without them (``tests/integration/test_detection.py``,
 ``tests/learnability/test_detectors_detect.py``; a defense does change it and counts)."""
 
 
+def _run_values(runs: Sequence[Mapping[str, Any]], metrics: Mapping[str, Mapping[str, float]],
+                name: str) -> np.ndarray:
+    """``name`` of each of ``runs`` [n] (NaN where a run lacks it)."""
+    return np.asarray([metrics.get(run["run_id"], {}).get(name, math.nan) for run in runs],
+                      dtype=np.float64)
+
+
 @dataclass(frozen=True)
 class _Cell:
     """The ok runs of one leaderboard cell, sorted by seed."""
@@ -81,8 +88,7 @@ class _Cell:
 
     def values(self, metrics: Mapping[str, Mapping[str, float]], name: str) -> np.ndarray:
         """``name`` of each run [n] (NaN where a run lacks it)."""
-        return np.asarray([metrics.get(run["run_id"], {}).get(name, math.nan)
-                           for run in self.runs], dtype=np.float64)
+        return _run_values(self.runs, metrics, name)
 
     @property
     def first(self) -> Mapping[str, Any]:
@@ -153,13 +159,33 @@ def _estimate(values: np.ndarray) -> str:
     return _summary_text(summarize(values))
 
 
-def _flushed(run: Mapping[str, Any]) -> bool:
-    """Whether ``run``'s provenance says it flushed subnormal floats to zero."""
+def _provenance(run: Mapping[str, Any]) -> dict[str, Any]:
+    """``run``'s provenance facts; empty where it has none or they are not a JSON object."""
     try:
         facts = json.loads(run.get("provenance_json") or "{}")
     except json.JSONDecodeError:
-        return False
-    return isinstance(facts, dict) and facts.get("flush_denormal") is True
+        return {}
+    return facts if isinstance(facts, dict) else {}
+
+
+def _flushed(run: Mapping[str, Any]) -> bool:
+    """Whether ``run``'s provenance says it flushed subnormal floats to zero."""
+    return _provenance(run).get("flush_denormal") is True
+
+
+UNRECORDED_HOST = "?"
+"""The host letter of a run stored before runs recorded their host."""
+
+
+def _host_letter(run: Mapping[str, Any], hosts: dict[str, str]) -> str:
+    """The letter of the host ``run`` ran on (its provenance's ``cpu`` facts): the one
+    ``hosts`` gives that host, else the next free letter, which ``hosts`` then keeps."""
+    cpu = _provenance(run).get("cpu")
+    if not isinstance(cpu, dict):
+        return UNRECORDED_HOST
+    host = (f"{cpu.get('model') or 'unknown CPU'}, torch {cpu.get('torch_capability')} "
+            f"kernels, numpy {cpu.get('numpy')}")
+    return hosts.setdefault(host, chr(ord("A") + len(hosts)))
 
 
 def _cells(runs: Sequence[Mapping[str, Any]]) -> list[_Cell]:
@@ -489,32 +515,42 @@ class _Findings:
     # -- costs ------------------------------------------------------------------------------
 
     def costs(self) -> list[str]:
-        groups: dict[tuple[str, str], list[_Cell]] = {}
+        hosts: dict[str, str] = {}  # host -> its letter, in the order the cells meet them
+        groups: dict[tuple[str, str], dict[str, list[Mapping[str, Any]]]] = {}
         for cell in self.cells:
-            groups.setdefault((cell.key.suite, cell.key.agent), []).append(cell)
+            by_host = groups.setdefault((cell.key.suite, cell.key.agent), {})
+            for run in cell.runs:
+                by_host.setdefault(_host_letter(run, hosts), []).append(run)
         rows = []
-        for (suite, agent), cells in sorted(groups.items()):
-            runs = sum(len(c.runs) for c in cells)
-            values = [np.concatenate([c.values(self.metrics, m) for c in cells])
-                      for m in COST_METRICS]
-            frames = {int(spec_of(c.first).get("budget", {}).get("frames", 0)) for c in cells}
-            flushed = sum(_flushed(run) for c in cells for run in c.runs)
-            rows.append([suite, agent, str(runs), ", ".join(f"{f:,}" for f in sorted(frames)),
-                         *(format_estimate(summarize(v)) for v in values),
-                         f"{flushed} of {runs}"])
+        for (suite, agent), by_host in sorted(groups.items()):
+            for letter in sorted(by_host, key=lambda h: (h == UNRECORDED_HOST, h)):
+                runs = by_host[letter]
+                frames = {int(spec_of(run).get("budget", {}).get("frames", 0)) for run in runs}
+                rows.append([suite, agent, letter, str(len(runs)),
+                             ", ".join(f"{f:,}" for f in sorted(frames)),
+                             *(format_estimate(summarize(_run_values(runs, self.metrics, m)))
+                               for m in COST_METRICS),
+                             f"{sum(map(_flushed, runs))} of {len(runs)}"])
         if not rows:
             return []
+        legend = [f"{letter} = {host}" for host, letter in hosts.items()]
+        if any(row[2] == UNRECORDED_HOST for row in rows):
+            legend.append(f"{UNRECORDED_HOST} = not recorded (stored before runs recorded "
+                          "their host)")
         return ["## Wall time and frames/s per run type", "",
                 "Over every ok run of each suite and agent (all its envs, attacks and "
-                "defenses): IQM [95% CI]. `cost/wall_s` is the whole run (build, training, "
-                "evaluation, scans; of a resumed run, its last segment), `cost/train_s` the "
-                "training loop of every segment, `cost/frames_per_s` the training frames over "
-                "`cost/train_s`. Runs share the machine with the suite's other workers. "
-                "`flushed`: the runs that computed with subnormal floats flushed to zero "
-                "(their provenance says so); a run stored before runs did that paid for "
-                "subnormals, up to twice the training time (README \"Measured\").", "",
-                *_table(["suite", "agent", "runs", "frames", "cost/wall_s", "cost/train_s",
-                         "cost/frames_per_s", "flushed"], rows)]
+                "defenses) on one host: IQM [95% CI]. `cost/wall_s` is the whole run (build, "
+                "training, evaluation, scans; of a resumed run, its last segment), "
+                "`cost/train_s` the training loop of every segment, `cost/frames_per_s` the "
+                "training frames over `cost/train_s`. Runs share the machine with the "
+                "suite's other workers. `host`: the machine the runs ran on (their "
+                "provenance's `cpu`); wall times compare only within one host. `flushed`: the "
+                "runs that computed with subnormal floats flushed to zero (their provenance "
+                "says so); a run stored before runs did that paid for subnormals, up to twice "
+                "the training time (README \"Measured\").", "",
+                *_table(["suite", "agent", "host", "runs", "frames", "cost/wall_s",
+                         "cost/train_s", "cost/frames_per_s", "flushed"], rows),
+                "Hosts: " + "; ".join(legend) + ".", ""]
 
     # -- literature -------------------------------------------------------------------------
 

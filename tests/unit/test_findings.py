@@ -167,11 +167,29 @@ def test_costs_and_determinism() -> None:
         run["provenance_json"] = json.dumps(facts)
     text = render_findings(runs, metrics)
     costs = _section(text, "## Wall time and frames/s per run type")
-    assert "| gen | dqn | 10 | 1,000 | 10 [10, 10] | 8 [8, 8] | 125 [125, 125] | 3 of 10 |" \
+    assert "| gen | dqn | ? | 10 | 1,000 | 10 [10, 10] | 8 [8, 8] | 125 [125, 125] | 3 of 10 |" \
         in costs
-    assert "| gen | dqn-l2 | 10 | 1,000 |" in costs and costs.count("| 0 of 10 |") == 1
+    assert "| gen | dqn-l2 | ? | 10 | 1,000 |" in costs and costs.count("| 0 of 10 |") == 1
+    assert "Hosts: ? = not recorded" in costs
     assert render_findings(list(reversed(runs)), metrics) == text
     assert "\n\n\n" not in text and text.endswith("\n")
+
+
+def test_costs_have_a_row_per_host() -> None:
+    runs, metrics = _generalization()
+    dqn = [r for r in runs if r["agent"] == "dqn"]
+    avx2 = {"model": "AMD EPYC", "torch_capability": "AVX2", "numpy": "2.4.6"}
+    for i, run in enumerate(dqn):
+        cpu = avx2 if i < 4 else {**avx2, "torch_capability": "AVX512"}
+        run["provenance_json"] = json.dumps({"cpu": cpu, "flush_denormal": True})
+        # the slower host's runs take twice as long
+        metrics[run["run_id"]]["cost/wall_s"] = 20.0 if i < 4 else 10.0
+    costs = _section(render_findings(runs, metrics), "## Wall time and frames/s per run type")
+    assert "| gen | dqn | A | 4 | 1,000 | 20 [20, 20] |" in costs
+    assert "| gen | dqn | B | 6 | 1,000 | 10 [10, 10] |" in costs
+    assert "| gen | dqn-l2 | ? | 10 | 1,000 |" in costs
+    assert ("Hosts: A = AMD EPYC, torch AVX2 kernels, numpy 2.4.6; B = AMD EPYC, torch AVX512 "
+            "kernels, numpy 2.4.6; ? = not recorded") in costs
 
 
 def test_bench_files_are_recognised_by_their_keys(tmp_path: Path) -> None:
