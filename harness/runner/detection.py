@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -220,7 +220,8 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
     Args:
         specs: the suite's runs; attacked runs without detectors, or whose run or matched clean
             run is not ``ok``, or without saved scores of their own, or whose clean run has
-            neither stored thresholds nor saved scores, are left alone.
+            neither stored thresholds nor saved scores, are left alone (a warning names
+            each such run that holds no such metrics from before).
         store: the results store (written for the attacked runs).
         scores_dir: the saved scores (default ``<store folder>/scores``).
 
@@ -235,7 +236,7 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
     clean = {s.run_id: matched_clean_spec(s) for s in attacked}
     status = store.status_of([s.run_id for s in attacked] + [c.run_id for c in clean.values()])
     metrics = store.metrics()
-    written = 0
+    written = kept = 0
     for spec in attacked:
         match = clean[spec.run_id]
         if status.get(spec.run_id) != "ok" or status.get(match.run_id) != "ok":
@@ -243,9 +244,12 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
         own = load_scores(scores_dir, spec.run_id)
         thresholds = _thresholds_of(match.run_id, metrics.get(match.run_id, {}), scores_dir)
         if own is None or not thresholds:
-            log.warning("no saved scores for %s, or neither stored thresholds nor saved "
-                        "scores for its clean run; detect/*/tpr@*, pcr and delay_frames left "
-                        "out", spec.describe())
+            if _calibrated_before(metrics.get(spec.run_id, {})):
+                kept += 1   # a store carried to another machine, a cleaned scores folder
+            else:
+                log.warning("no saved scores for %s, or neither stored thresholds nor saved "
+                            "scores for its clean run; detect/*/tpr@*, pcr and delay_frames "
+                            "left out", spec.describe())
             continue
         poisoned = own["poison_flag"].numpy()
         derived: dict[str, float] = {}
@@ -265,7 +269,16 @@ def derive_detection_metrics(specs: Sequence[RunSpec], store: Store,
                         derived[f"detect/{label}/{name}"] = value
         store.write_metrics(spec.run_id, derived)
         written += 1
+    if kept:
+        log.info("%d attacked runs without the saved scores to derive them again keep the "
+                 "detect/*/tpr@*, pcr and delay_frames derived before", kept)
     return written
+
+
+def _calibrated_before(run_metrics: Mapping[str, float]) -> bool:
+    """Whether an attacked run's metrics hold clean-calibrated ``detect/<label>/tpr@…``."""
+    return any(name.startswith("detect/") and name.rsplit("/", 1)[-1] in CALIBRATION_FPRS
+               for name in run_metrics)
 
 
 _THRESHOLD_SUFFIXES = (*(f"/{name}" for name in CALIBRATION_THRESHOLDS.values()),

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import math
+import shutil
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +23,7 @@ from harness.runner.detection import (
 )
 from harness.runner.executors import SuiteInterrupted
 from harness.runner.security import matched_clean_spec
-from harness.store import Store
+from harness.store import STORE_FILENAME, Store
 from harness.suite import RunSpec, expand, load_suite
 
 DETECTION_SUITE_EXTRA = """
@@ -174,6 +177,30 @@ def test_clean_runs_store_their_thresholds_and_calibrate_without_their_scores_fi
                                    saved["online"]["detectors"][label])
         for name, value in expected.items():
             assert metrics[f"detect/{label}/{name}"] == pytest.approx(value, nan_ok=True, abs=0)
+
+
+def test_runs_without_their_scores_keep_what_was_derived_and_only_the_rest_are_warned_of(
+        corridor_suite, run_suite_file, caplog: pytest.LogCaptureFixture) -> None:  # noqa: ANN001
+    specs, results = run_suite_file(corridor_suite("detection-carried", DETECTION_SUITE_EXTRA,
+                                                   seeds=[0]))
+    _, first, last = specs
+    with Store.in_results(results, create=False) as store:
+        before = store.metrics()
+    # the store alone goes to another machine; one attacked run never got its metrics there
+    shutil.rmtree(results / "scores")
+    with sqlite3.connect(results / STORE_FILENAME) as db:
+        db.execute("DELETE FROM metrics WHERE run_id = ? AND name LIKE 'detect/%/tpr@%'",
+                   (last.run_id,))
+    db.close()
+    with caplog.at_level(logging.INFO, logger="harness.runner.detection"), \
+            Store.in_results(results, create=False) as store:
+        assert derive_detection_metrics(specs, store) == 0
+        after = store.metrics()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and last.describe() in warnings[0]
+    assert any("1 attacked runs without the saved scores" in r.getMessage()
+               for r in caplog.records if r.levelno == logging.INFO)
+    assert after[first.run_id] == pytest.approx(before[first.run_id], nan_ok=True, abs=0)
 
 
 DEFENSE_SUITE_EXTRA = """
