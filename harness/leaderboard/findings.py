@@ -38,7 +38,9 @@ from harness.leaderboard.generalization import sweep_group
 from harness.leaderboard.render import (
     MISSING, format_estimate, format_number, md_table, md_text,
 )
-from harness.leaderboard.tables import CellKey, Leaderboard, agent_of, cell_key, spec_of
+from harness.leaderboard.tables import (
+    CellKey, Leaderboard, agent_of, cell_key, json_column, spec_of,
+)
 from harness.stats import Summary, difference_ci, iqm, median, summarize
 
 FINDINGS_FILENAME = "FINDINGS.md"
@@ -159,18 +161,9 @@ def _estimate(values: np.ndarray) -> str:
     return _summary_text(summarize(values))
 
 
-def _provenance(run: Mapping[str, Any]) -> dict[str, Any]:
-    """``run``'s provenance facts; empty where it has none or they are not a JSON object."""
-    try:
-        facts = json.loads(run.get("provenance_json") or "{}")
-    except json.JSONDecodeError:
-        return {}
-    return facts if isinstance(facts, dict) else {}
-
-
 def _flushed(run: Mapping[str, Any]) -> bool:
     """Whether ``run``'s provenance says it flushed subnormal floats to zero."""
-    return _provenance(run).get("flush_denormal") is True
+    return json_column(run, "provenance_json").get("flush_denormal") is True
 
 
 UNRECORDED_HOST = "?"
@@ -180,7 +173,7 @@ UNRECORDED_HOST = "?"
 def _host_letter(run: Mapping[str, Any], hosts: dict[str, str]) -> str:
     """The letter of the host ``run`` ran on (its provenance's ``cpu`` facts): the one
     ``hosts`` gives that host, else the next free letter, which ``hosts`` then keeps."""
-    cpu = _provenance(run).get("cpu")
+    cpu = json_column(run, "provenance_json").get("cpu")
     if not isinstance(cpu, dict):
         return UNRECORDED_HOST
     host = (f"{cpu.get('model') or 'unknown CPU'}, torch {cpu.get('torch_capability')} "

@@ -201,13 +201,18 @@ def cell_key(run: Mapping[str, Any]) -> CellKey:
         attack=str(run.get("attack") or "none"), defense=str(run.get("defense") or "none"))
 
 
-def spec_of(run: Mapping[str, Any]) -> dict[str, Any]:
-    """The ``runs`` row's spec as a dict; ``{}`` when ``spec_json`` is not a JSON object."""
+def json_column(run: Mapping[str, Any], column: str) -> dict[str, Any]:
+    """The ``runs`` row's JSON ``column`` as a dict; ``{}`` when it is not a JSON object."""
     try:
-        spec = json.loads(run.get("spec_json") or "{}")
+        value = json.loads(run.get(column) or "{}")
     except json.JSONDecodeError:
         return {}
-    return spec if isinstance(spec, dict) else {}
+    return value if isinstance(value, dict) else {}
+
+
+def spec_of(run: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``runs`` row's spec as a dict; ``{}`` when ``spec_json`` is not a JSON object."""
+    return json_column(run, "spec_json")
 
 
 def agent_of(run: Mapping[str, Any]) -> tuple[str, str, tuple[str, ...]]:
