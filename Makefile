@@ -53,7 +53,8 @@ publish: install
 	$(BIN)/python bench/highway_throughput.py --json results/bench/highway_throughput.json \
 		|| status=$$?; \
 	$(BIN)/bellwether leaderboard --results $(PUBLISH_RESULTS) --out results/leaderboard \
-		--findings results/FINDINGS.md $(addprefix --bench ,$(PUBLISH_BENCH)) && exit $$status
+		--findings results/FINDINGS.md $(addprefix --bench ,$(PUBLISH_BENCH)) \
+		$(addprefix --expect ,$(PUBLISH_SUITES)) && exit $$status
 
 clean-results:
 	rm -rf results/bellwether.sqlite* results/leaderboard

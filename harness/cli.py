@@ -72,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     board.add_argument("--suites", type=Path, default=Path("suites"), metavar="DIR",
                        help="where the findings look up <suite>.toml of each stored suite, "
                             "for its run count (default: suites)")
+    board.add_argument("--expect", action="append", default=[], metavar="SUITE",
+                       help="a suite (<suite>.toml in --suites) the findings count as part of "
+                            "the benchmark even while the store holds none of its runs "
+                            "(repeatable)")
     board.add_argument("--bench", type=Path, action="append", default=[], metavar="JSON",
                        help="a --json file of bench/throughput.py or bench/highway_throughput.py "
                             "whose table the findings include (repeatable)")
@@ -359,7 +363,8 @@ def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> in
         board = build_leaderboard(store)
         findings = None
         if args.findings is not None:
-            findings = _findings_text(store, board, args.suites, args.bench, err)
+            findings = _findings_text(store, board, args.suites, args.expect, args.bench,
+                                      err)
             if findings is None:
                 return EXIT_CONFIG
         written = _write_leaderboard(store, args.out or args.results / "leaderboard", out, err,
@@ -377,21 +382,28 @@ def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> in
 
 
 def _findings_text(store: Store, board: Leaderboard, suites_dir: Path,
-                   bench_files: Sequence[Path], err: Console) -> str | None:
+                   expect: Sequence[str], bench_files: Sequence[Path],
+                   err: Console) -> str | None:
     """The findings of ``store`` (``board`` is its leaderboard); None (with a message) when a
-    suite file of a stored suite or a bench file cannot be read."""
+    suite file of a stored or expected suite or a bench file cannot be read."""
     from harness.errors import ConfigError
     from harness.leaderboard.findings import BenchFileError, load_bench, render_findings
     from harness.suite import expand, load_suite
 
     runs = store.runs()
     expected: dict[str, int] = {}
-    for name in sorted({str(run["suite"]) for run in runs}):
+    for name in sorted({str(run["suite"]) for run in runs} | set(expect)):
         path = suites_dir / f"{name}.toml"
         if not path.is_file():
+            if name in expect:
+                err.print(f"error: --expect: {name!r}: no suite file {path} (given --suites "
+                          f"{suites_dir}; allowed: the name of a <suite>.toml in it)",
+                          markup=False)
+                return None
             continue
         try:
-            expected[name] = len(expand(load_suite(path)))
+            suite = load_suite(path)
+            expected[suite.name] = len(expand(suite))
         except ConfigError as exc:
             err.print(f"error: --suites: {exc}", markup=False)
             return None

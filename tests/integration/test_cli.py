@@ -305,6 +305,50 @@ def test_leaderboard_writes_the_findings_with_the_suites_run_counts(
     assert (results / "leaderboard" / "leaderboard.md").is_file()
 
 
+def test_an_expected_suite_without_runs_is_listed_as_incomplete(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    assert run_cli(capsys, "run", tiny_suite, "--results", results, "--executor", "serial",
+                   "--quiet", "--no-leaderboard")[0] == 0
+    suites = tmp_path / "suites"
+    suites.mkdir()
+    (suites / "tiny.toml").write_text(tiny_suite.read_text())
+    later = tiny_suite.read_text().replace('name = "tiny"', 'name = "later"')
+    assert 'name = "later"' in later
+    (suites / "later.toml").write_text(later)
+    findings = tmp_path / "FINDINGS.md"
+    code, _, err = run_cli(capsys, "leaderboard", "--results", results, "--findings",
+                           findings, "--suites", suites, "--expect", "later",
+                           "--expect", "tiny")
+    assert code == 0, err
+    text = findings.read_text()
+    # no run of "later" is stored, yet it is counted: 0 of its 2 runs, and named provisional
+    assert "| [`suites/later.toml`](../suites/later.toml) | 0 | 0 | 2 | 0 | incomplete |" in text
+    assert "| [`suites/tiny.toml`](../suites/tiny.toml) | 2 | 0 | 2 | 2 | complete |" in text
+    assert "**Provisional:** the store does not hold every run of later (0 of 2 runs ok)" in text
+    # without --expect the suite the store has no run of is not mentioned
+    code, _, err = run_cli(capsys, "leaderboard", "--results", results, "--findings",
+                           findings, "--suites", suites)
+    assert code == 0, err
+    assert "later" not in findings.read_text()
+
+
+def test_an_expected_suite_without_a_file_exits_2_and_writes_nothing(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    results = tmp_path / "results"
+    assert run_cli(capsys, "run", tiny_suite, "--results", results, "--executor", "serial",
+                   "--quiet", "--no-leaderboard")[0] == 0
+    findings, board = tmp_path / "FINDINGS.md", tmp_path / "board"
+    code, _, err = run_cli(capsys, "leaderboard", "--results", results, "--out", board,
+                           "--findings", findings, "--suites", tiny_suite.parent,
+                           "--expect", "nosuch")
+    assert code == 2
+    message = one_line(err)
+    assert "--expect" in message and "'nosuch'" in message and "allowed" in message
+    assert str(tiny_suite.parent / "nosuch.toml") in message
+    assert not findings.exists() and not board.exists()
+
+
 def test_a_bad_bench_file_exits_2_and_writes_nothing(tiny_suite: Path, tmp_path: Path,
                                                      capsys) -> None:  # noqa: ANN001
     results = tmp_path / "results"
