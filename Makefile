@@ -3,6 +3,8 @@
 # make bench - throughput benchmark against a plain-PyTorch reference loop
 # make publish - every benchmark suite at its full budget into results/publish (hours; resumable),
 #                then the bench numbers, results/leaderboard/ and results/FINDINGS.md from that store
+# make tables  - only the last step: results/leaderboard/ and results/FINDINGS.md from the store
+# make check-tables - rebuild them elsewhere and fail unless the committed ones are byte-identical
 PYTHON ?= python3.11
 VENV ?= .venv
 # torchrl 0.15's compiled extension (prioritized replay) matches this torch; override with care.
@@ -20,7 +22,11 @@ PUBLISH_SUITES ?= generalization-cartpole generalization-frozenlake highway-gene
 PUBLISH_RESULTS ?= results/publish
 PUBLISH_BENCH := results/bench/throughput.json results/bench/highway_throughput.json
 
-.PHONY: demo test bench publish install clean-results
+# What builds the published tables from the store (make tables, make check-tables, make publish).
+TABLES_ARGS = --results $(PUBLISH_RESULTS) $(addprefix --bench ,$(PUBLISH_BENCH)) \
+	$(addprefix --expect ,$(PUBLISH_SUITES))
+
+.PHONY: demo test bench publish tables check-tables install clean-results
 
 install: $(STAMP)
 
@@ -52,9 +58,22 @@ publish: install
 	$(BIN)/python bench/throughput.py --json results/bench/throughput.json || status=$$?; \
 	$(BIN)/python bench/highway_throughput.py --json results/bench/highway_throughput.json \
 		|| status=$$?; \
-	$(BIN)/bellwether leaderboard --results $(PUBLISH_RESULTS) --out results/leaderboard \
-		--findings results/FINDINGS.md $(addprefix --bench ,$(PUBLISH_BENCH)) \
-		$(addprefix --expect ,$(PUBLISH_SUITES)) && exit $$status
+	$(MAKE) --no-print-directory tables && exit $$status
+
+tables: install
+	$(BIN)/bellwether leaderboard $(TABLES_ARGS) --out results/leaderboard \
+		--findings results/FINDINGS.md
+
+# The committed tables must be what the committed store (and bench files) give, byte for byte.
+check-tables: install
+	@dir=$$(mktemp -d) && trap 'rm -rf "$$dir"' EXIT && \
+	$(BIN)/bellwether leaderboard $(TABLES_ARGS) --out "$$dir/leaderboard" \
+		--findings "$$dir/FINDINGS.md" >/dev/null && \
+	{ diff -rq results/leaderboard "$$dir/leaderboard" && \
+	  diff -u results/FINDINGS.md "$$dir/FINDINGS.md" || \
+	  { echo "check-tables: the committed tables are not what $(PUBLISH_RESULTS) gives" \
+	    "(make tables rebuilds them)" >&2; exit 1; }; } && \
+	echo "check-tables: results/leaderboard/ and results/FINDINGS.md are the store's"
 
 clean-results:
 	rm -rf results/bellwether.sqlite* results/leaderboard
