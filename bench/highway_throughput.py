@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.envs import MultiLevelEnv, Split, build_split
+from harness.runner.run import cpu_facts
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
 # torch and the runner are imported inside the functions that need them: env workers start
@@ -214,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps({
             "measurements": [asdict(m) for m in results], "cores": cores, "num_envs": num_envs,
             "load_before": load_before, "load_after": load_after, "dqn_run": dqn_costs,
-            "versions": package_versions()}, indent=2))
+            "versions": package_versions(), "cpu": cpu_facts()}, indent=2))
     return 0
 
 

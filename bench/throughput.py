@@ -41,6 +41,7 @@ from harness.agents import DQNConfig
 from harness.critics import MLPCriticConfig
 from harness.runner import run_one
 from harness.runner.executors import quiet_torchrl
+from harness.runner.run import cpu_facts
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -213,7 +214,8 @@ def main() -> None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({
             "command": " ".join(sys.argv), "frames": args.frames, "repeats": args.repeats,
-            "environment": environment, "summary": summary, "ratios": ratios,
+            "environment": environment, "cpu": cpu_facts(), "summary": summary,
+            "ratios": ratios,
             "paired_ratios": paired,
             "samples": [asdict(s) for s in samples],
         }, indent=2))

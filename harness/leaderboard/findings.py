@@ -176,9 +176,21 @@ def _host_letter(run: Mapping[str, Any], hosts: dict[str, str]) -> str:
     cpu = json_column(run, "provenance_json").get("cpu")
     if not isinstance(cpu, dict):
         return UNRECORDED_HOST
-    host = (f"{cpu.get('model') or 'unknown CPU'}, torch {cpu.get('torch_capability')} "
+    return hosts.setdefault(_host_name(cpu), chr(ord("A") + len(hosts)))
+
+
+def _host_name(cpu: Mapping[str, Any]) -> str:
+    """A host as its ``cpu`` facts (:func:`harness.runner.run.cpu_facts`) describe it."""
+    return (f"{cpu.get('model') or 'unknown CPU'}, torch {cpu.get('torch_capability')} "
             f"kernels, numpy {cpu.get('numpy')}")
-    return hosts.setdefault(host, chr(ord("A") + len(hosts)))
+
+
+def _bench_host(data: Mapping[str, Any]) -> str:
+    """Where a bench file was measured: its ``cpu`` facts (files written before the bench
+    scripts recorded them say so)."""
+    cpu = data.get("cpu")
+    return (f"host {_host_name(cpu)}" if isinstance(cpu, dict)
+            else "host not recorded (written before the bench scripts recorded it)")
 
 
 def _cells(runs: Sequence[Mapping[str, Any]]) -> list[_Cell]:
@@ -619,7 +631,8 @@ def _bench_sections(bench: Mapping[str, Mapping[str, Any]]) -> list[str]:
                 f"`{throughput['command']}` ({throughput['frames']:,} frames, "
                 f"{throughput['repeats']} repeats, medians; "
                 f"torch {throughput['environment']['torch']}, "
-                f"{throughput['environment']['cpu_count']} cores):", "",
+                f"{throughput['environment']['cpu_count']} cores; {_bench_host(throughput)}):",
+                "",
                 *_table(["loop", "frames/s", "train s", "wall s"], rows), *ratios, ""]
     highway = bench.get("highway_throughput")
     if highway:
@@ -630,7 +643,8 @@ def _bench_sections(bench: Mapping[str, Mapping[str, Any]]) -> list[str]:
                 for m in measurements]
         out += ["## Env-bound families against the raw env", "",
                 f"highway: `bench/highway_throughput.py` ({highway['num_envs']} envs, "
-                f"{highway['cores']} cores); raw = one env stepped with random actions.", "",
+                f"{highway['cores']} cores; {_bench_host(highway)}); raw = one env stepped "
+                "with random actions.", "",
                 *_table(["loop", "frames/s", "× raw"], rows)]
     return out
 

@@ -205,6 +205,25 @@ def test_bench_files_are_recognised_by_their_keys(tmp_path: Path) -> None:
     text = render_findings([], {}, bench={kind: data})
     assert "| harness | 6,000 | 8.3 | 9.9 |" in text
     assert "- harness / reference(default Adam): 1.07" in text
+    assert "2 cores; host not recorded (written before the bench scripts recorded it))" in text
+
+
+def test_bench_tables_name_the_host_they_were_measured_on() -> None:
+    cpu = {"model": "AMD EPYC", "torch_capability": "AVX2", "numpy": "2.4.6"}
+    throughput = {"command": "bench/throughput.py", "frames": 50000, "repeats": 3,
+                  "environment": {"torch": "2.14.1", "cpu_count": 2}, "cpu": cpu,
+                  "summary": {"harness": {"frames_per_s": 6000.0, "train_s": 8.3,
+                                          "wall_s": 9.9}}, "ratios": {}}
+    highway = {"measurements": [{"name": "raw", "frames_per_s": 50.0},
+                                {"name": "vector", "frames_per_s": 85.0}],
+               "num_envs": 8, "cores": 2}
+    text = render_findings([], {}, bench={"throughput": throughput,
+                                          "highway_throughput": highway})
+    host = "host AMD EPYC, torch AVX2 kernels, numpy 2.4.6"
+    assert f"torch 2.14.1, 2 cores; {host}):" in text
+    # the highway file has no cpu facts: it says so
+    assert "(8 envs, 2 cores; host not recorded" in text
+    assert "| vector | 85.0 | 1.70 |" in text
 
 
 @pytest.mark.parametrize(("content", "message"), [
