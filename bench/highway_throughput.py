@@ -40,7 +40,6 @@ from pathlib import Path
 import numpy as np
 
 from harness.envs import MultiLevelEnv, Split, build_split
-from harness.runner.run import cpu_facts
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
 # torch and the runner are imported inside the functions that need them: env workers start
@@ -212,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     if dqn_costs:
         print("dqn run: " + ", ".join(f"{k} {v:.3g}" for k, v in sorted(dqn_costs.items())))
     if args.json is not None:
+        from harness.runner.run import cpu_facts
+
         args.json.write_text(json.dumps({
             "measurements": [asdict(m) for m in results], "cores": cores, "num_envs": num_envs,
             "load_before": load_before, "load_after": load_after, "dqn_run": dqn_costs,
