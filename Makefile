@@ -12,6 +12,9 @@ TORCH_VERSION ?= 2.14.1
 # The tests cover highway-env, Meta-World and the Ray executor, so the venv gets every extra;
 # EXTRAS=dev gives a lean venv whose tests of those parts skip with the reason.
 EXTRAS ?= all
+# make test's pytest workers (pytest-xdist; "auto": one per CPU). Each takes a whole test file,
+# so a file's module fixtures run once; TEST_WORKERS=0 runs the tests in this process, in order.
+TEST_WORKERS ?= auto
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.bellwether-installed-torch-$(TORCH_VERSION)-$(EXTRAS)
 
@@ -44,7 +47,7 @@ demo: install
 	@echo "leaderboard: results/leaderboard/index.html (also leaderboard.md, leaderboard.csv)"
 
 test: install
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: install
 	$(BIN)/python bench/throughput.py
