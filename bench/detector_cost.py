@@ -14,7 +14,11 @@ process.
     in turn: without detectors, and with each detector scoring every written and every sampled
     batch (``harness.detectors.online``). Ratio = training seconds with / without, of the
     medians, and the median of each repeat's paired ratio (the detector's run against the run
-    without detectors just before it).
+    without detectors just before it). Also each detector's *in-run share*: the wall time the
+    monitor spent in its scoring and learning (``TransitionMonitor.seconds``) over the same
+    run's training seconds. The share is timed inside one run, so the host's drift between
+    runs (±30% over minutes on a shared machine) does not enter it; it leaves out the indirect
+    cost (updates a little slower beside the monitor's work), which the ratios include.
 
 Usage (from the repository root)::
 
@@ -158,10 +162,13 @@ def main() -> None:
           f"(median of {args.repeats}; training seconds)")
     spec = quickstart_spec(args.frames)
     runs: dict[str, list[float]] = {"none": []}
+    shares: dict[str, list[float]] = {}
     for _ in range(args.repeats):
         runs["none"].append(trained_agent(spec)[2])
         for name in names:
-            runs.setdefault(name, []).append(trained_agent(spec, [name])[2])
+            agent, _, seconds = trained_agent(spec, [name])
+            runs.setdefault(name, []).append(seconds)
+            shares.setdefault(name, []).append(agent.monitor.seconds(name) / seconds)
     base = statistics.median(runs["none"])
     print(f"{'no detectors':<40} {base:8.2f} s   1.00x")
     for name in names:
@@ -172,6 +179,11 @@ def main() -> None:
                                                              strict=True)]
         print(f"{name:<40} {seconds:8.2f} s   {seconds / base:5.2f}x   paired: median "
               f"{statistics.median(paired):.3f}x ({min(paired):.3f}-{max(paired):.3f})")
+    print("in-run share: the detector's own online seconds / the same run's training seconds")
+    for name in names:
+        share = shares[name]
+        print(f"{name:<40} {100 * statistics.median(share):7.1f} %   "
+              f"({100 * min(share):.1f}-{100 * max(share):.1f} %)")
 
 
 if __name__ == "__main__":
