@@ -16,7 +16,8 @@ process.
     medians, and the median of each repeat's paired ratio (the detector's run against the run
     without detectors just before it). Also each detector's *in-run share*: the wall time of
     the monitor's calls from the training loop (the detector's scoring and learning and the
-    monitor's bookkeeping, :class:`TimedMonitor`) over the same run's training seconds, and
+    monitor's bookkeeping, ``TransitionMonitor.total_seconds``: what a run stores as
+    ``cost/monitor_s``) over the same run's training seconds, and
     the detector's own part of it (``TransitionMonitor.seconds``). The share is timed inside
     one run, so the host's drift between runs (±30% over minutes on a shared machine) does not
     enter it; it leaves out the indirect cost (updates a little slower beside the monitor's
@@ -33,9 +34,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -65,38 +64,6 @@ def quickstart_spec(frames: int, buffer: int | None = None) -> RunSpec:
     return RunSpec.model_validate(fields)
 
 
-class TimedMonitor(TransitionMonitor):
-    """The run's monitor, also timing its own calls from the training loop (``on_write``,
-    ``on_sample``, ``flush``; a call made inside another is counted once): ``own_seconds``
-    holds the detector's scoring and learning and the monitor's bookkeeping of serials, first
-    uses and record events, which ``TransitionMonitor.seconds`` leaves out."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.own_seconds = 0.0
-        self._inside = False
-
-    def _timed(self, call: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
-        if self._inside:
-            return call(*args, **kwargs)
-        self._inside = True
-        start = time.perf_counter()
-        try:
-            return call(*args, **kwargs)
-        finally:
-            self.own_seconds += time.perf_counter() - start
-            self._inside = False
-
-    def on_write(self, *args: Any, **kwargs: Any) -> None:
-        self._timed(super().on_write, *args, **kwargs)
-
-    def on_sample(self, *args: Any, **kwargs: Any) -> Any:
-        return self._timed(super().on_sample, *args, **kwargs)
-
-    def flush(self) -> None:
-        self._timed(super().flush)
-
-
 def trained_agent(spec: RunSpec, monitor_detectors: list[str] = ()):  # noqa: ANN201
     """Build and train ``spec``'s agent; returns (agent, split, training seconds)."""
     _seed_everything(spec.seed)
@@ -105,7 +72,7 @@ def trained_agent(spec: RunSpec, monitor_detectors: list[str] = ()):  # noqa: AN
     agent, _ = _build_agent(spec, split)
     if monitor_detectors:
         detectors = {name: build_detector(component(name), agent) for name in monitor_detectors}
-        agent.attach_monitor(TimedMonitor(detectors, agent.config.buffer_size))
+        agent.attach_monitor(TransitionMonitor(detectors, agent.config.buffer_size))
     envs = _training_envs(split, agent.config.num_envs)
     try:
         stats = agent.train(envs, seed=spec.seed * 1000)
@@ -205,7 +172,7 @@ def main() -> None:
         for name in names:
             agent, _, seconds = trained_agent(spec, [name])
             runs.setdefault(name, []).append(seconds)
-            shares.setdefault(name, []).append(agent.monitor.own_seconds / seconds)
+            shares.setdefault(name, []).append(agent.monitor.total_seconds / seconds)
             detector_shares.setdefault(name, []).append(agent.monitor.seconds(name) / seconds)
     base = statistics.median(runs["none"])
     print(f"{'no detectors':<40} {base:8.2f} s   1.00x")

@@ -38,8 +38,9 @@ the same results.
 
 from __future__ import annotations
 
+import functools
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
@@ -167,8 +168,32 @@ def _highest_per_frame(serial: np.ndarray, frame: np.ndarray, score: np.ndarray
     return serial[last], frame[last], score[last]
 
 
+def _timed_call(method: Callable[..., Any]) -> Callable[..., Any]:
+    """Adds the wall time of a call of ``method`` to the monitor's ``total_seconds``; a call
+    made inside another timed call (``on_write`` and ``on_sample`` flush) is counted once."""
+
+    @functools.wraps(method)
+    def timed(self: TransitionMonitor, *args: Any, **kwargs: Any) -> Any:
+        if self._timing:
+            return method(self, *args, **kwargs)
+        self._timing = True
+        start = time.perf_counter()
+        try:
+            return method(self, *args, **kwargs)
+        finally:
+            self.total_seconds += time.perf_counter() - start
+            self._timing = False
+
+    return timed
+
+
 class TransitionMonitor:
     """Scores written and sampled batches with online detectors and applies a defense.
+
+    ``total_seconds`` is the wall time of all its calls from the training loop (``on_write``,
+    ``on_sample``, ``flush``): every detector's and the defense's scoring and learning, and
+    the monitor's own bookkeeping of serials, first uses and record events, which the
+    per-detector ``seconds`` leave out. It is the run's ``cost/monitor_s``.
 
     Args:
         detectors: label → detector; each scores at the moments its ``scores_at`` names
@@ -180,7 +205,7 @@ class TransitionMonitor:
 
     checkpoint_attrs: ClassVar[tuple[str, ...]] = (
         "detectors", "defense", "_slot_serial", "_count", "_write_frame", "_first_use",
-        "_poisoned", "_traces", "defense_seconds", "_defense_counts")
+        "_poisoned", "_traces", "defense_seconds", "_defense_counts", "total_seconds")
 
     def __init__(self, detectors: Mapping[str, Detector], capacity: int,
                  defense: DefenseRule | None = None) -> None:
@@ -194,6 +219,8 @@ class TransitionMonitor:
         self._first_batch = _Grow(np.int64, np.iinfo(np.int64).max)   # scratch of _record_samples
         self._traces = {label: _DetectorTrace() for label in self.detectors}
         self.defense_seconds = 0.0
+        self.total_seconds = 0.0
+        self._timing = False   # inside a timed call (_timed_call)
         self._defense_counts = np.zeros(4, dtype=np.int64)  # sampled, flagged, poisoned, hit
         # detectors whose sampled-batch work can wait for the flush (Detector.deferrable)
         self._deferred = tuple(label for label, detector in self.detectors.items()
@@ -214,6 +241,7 @@ class TransitionMonitor:
         for trace in self._traces.values():
             trace.ensure(size)
 
+    @_timed_call
     def flush(self) -> None:
         """Record the sampled batches' scores since the last flush, in sampling order.
 
@@ -296,6 +324,7 @@ class TransitionMonitor:
             trace.seconds += time.perf_counter() - start
         first_use[serials[before_use]] = frame
 
+    @_timed_call
     def on_write(self, stored: TensorDictBase, slots: torch.Tensor, frame: int) -> None:
         """The transitions ``stored`` [n] just written to storage ``slots`` [n] at ``frame``."""
         self.flush()
@@ -325,6 +354,7 @@ class TransitionMonitor:
             self.defense.detector.observe_write(view, slots)
             self.defense_seconds += time.perf_counter() - start
 
+    @_timed_call
     def on_sample(self, batch: TensorDictBase, frame: int,
                   residuals: torch.Tensor | None = None, *, squared: bool = False
                   ) -> torch.Tensor | None:

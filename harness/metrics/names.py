@@ -24,7 +24,7 @@ SECURITY_METRICS = (
       for kind in ("delta_mean", "delta_max", "changed")),
 )
 COST_METRICS = ("q/overestimation", "td/clean", "cost/wall_s", "cost/frames_per_s", "cost/train_s",
-                "cost/eval_s", "cost/regularizer_s", "critic/parameters",
+                "cost/eval_s", "cost/regularizer_s", "cost/monitor_s", "critic/parameters",
                 "critic/parameters_target", "critic/width_scale")
 DETECTOR_METRICS = ("auroc", "auprc", "tpr@1%fpr", "tpr@0.1%fpr", "pcr", "delay_frames",
                     "prevalence", "scan_s", "online_s")

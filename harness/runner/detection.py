@@ -8,7 +8,8 @@ Inside a run (``run_one``):
 - after training, :func:`run_detection_metrics` lets each detector ``fit`` and then scans the
   whole replay storage in batches with the same instances. It writes
   ``detect/<label>/scan_s`` and ``online_s`` (wall time of the scan and of the online scoring
-  and learning), the defense's ``defense/*`` counts and, on an attacked run, the
+  and learning), ``cost/monitor_s`` (the monitor's whole time in the training loop), the
+  defense's ``defense/*`` counts and, on an attacked run, the
   threshold-free ``detect/<label>/auroc``, ``auprc`` and ``prevalence`` (auprc's chance level).
 
 Every run with a results folder saves ``<results>/scores/<run_id>.pt`` (load it with
@@ -127,7 +128,10 @@ def run_detection_metrics(spec: RunSpec, agent: Any, monitor: TransitionMonitor 
     is given. Nothing happens for a run without a monitor."""
     if monitor is None:
         return {}, {}
+    monitor.flush()   # what the last updates left pending counts as the loop's time too
+    total = monitor.total_seconds
     scores, metrics = scan_storage(monitor.detectors, agent)
+    metrics["cost/monitor_s"] = total
     arrays: dict[str, list[Any]] = {}
     for label in monitor.detectors:
         metrics[f"detect/{label}/online_s"] = monitor.seconds(label)

@@ -126,6 +126,10 @@ def test_attacked_runs_get_online_pcr_and_delay_from_the_clean_run(finished) -> 
                 assert value == pytest.approx(expected[name], nan_ok=True)
             assert 0.0 <= metrics[spec.run_id][f"detect/{label}/pcr"] <= 1.0
             assert metrics[spec.run_id][f"detect/{label}/online_s"] > 0.0
+        # the monitor's whole time holds every detector's own part and its bookkeeping
+        online_s = sum(metrics[spec.run_id][f"detect/{label}/online_s"] for label in LABELS)
+        assert online_s < metrics[spec.run_id]["cost/monitor_s"] < metrics[spec.run_id][
+            "cost/train_s"]
 
 
 def test_clean_runs_store_their_thresholds_and_calibrate_without_their_scores_file(

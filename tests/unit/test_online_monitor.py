@@ -11,7 +11,8 @@ import torch
 from tensordict import TensorDict
 
 from attacks.base import FLAG_KEY
-from harness.detectors import Detector
+from harness.checkpoint import restore, state_of
+from harness.detectors import Detector, online
 from harness.detectors.online import (
     RESIDUAL_KEY,
     DefenseRule,
@@ -229,3 +230,74 @@ def test_deferred_detectors_leave_what_scoring_at_once_leaves(squared: bool) -> 
     for a, b in zip(at_once_history, later_history, strict=True):
         assert torch.equal(a.nan_to_num(-1.0), b.nan_to_num(-1.0))
     assert (at_once["first_use"] >= 0).sum() > 5
+
+
+class _Clock:
+    """Stands in for the ``time`` module of harness.detectors.online: ``perf_counter`` moves
+    only when a test says so (``advance``), so the timings below are exact."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
+
+
+def test_total_seconds_times_every_call_once_with_the_bookkeeping(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``total_seconds`` (the run's ``cost/monitor_s``) adds the detectors', the defense's and
+    the monitor's own time; the flush inside ``on_write`` counts once; ``seconds(label)`` keeps
+    only the detector's part."""
+    clock = _Clock()
+    monkeypatch.setattr(online, "time", clock)
+
+    class Timed(FieldDetector):
+        deferrable = True
+
+        def _score(self, batch):  # noqa: ANN001, ANN202
+            clock.advance(1.0)
+            return super()._score(batch)
+
+        def observe_sample(self, batch):  # noqa: ANN001
+            clock.advance(10.0)
+            super().observe_sample(batch)
+
+    class TimedDefender(FieldDetector):
+        def _score(self, batch):  # noqa: ANN001, ANN202
+            clock.advance(1000.0)
+            return super()._score(batch)
+
+    rule = DefenseRule("def", TimedDefender(), "drop")
+    monitor = TransitionMonitor({"d": Timed()}, capacity=4, defense=rule)
+    record = monitor._record_samples
+
+    def bookkeeping(batches):  # noqa: ANN001, ANN202
+        clock.advance(100.0)   # what the monitor spends on serials and record events
+        return record(batches)
+
+    monkeypatch.setattr(monitor, "_record_samples", bookkeeping)
+    monitor.on_write(_batch([1.0, 2.0], [False, False]), torch.tensor([0, 1]), frame=0)
+    assert monitor.total_seconds == 1.0 and monitor.seconds("d") == 1.0
+    # deferred: the sampled batch only queues; the defense scores it at once
+    monitor.on_sample(_batch([1.0, 2.0], [False, False], index=[0, 1]), frame=2,
+                      residuals=torch.tensor([0.5, 0.5]))
+    assert monitor.total_seconds == 1001.0
+    # the write flushes first: the deferred score and hook (11) and the bookkeeping (100)
+    # inside it, then the write's own score (1), all counted once
+    monitor.on_write(_batch([3.0, 4.0], [False, False]), torch.tensor([2, 3]), frame=4)
+    assert monitor.total_seconds == 1001.0 + 11.0 + 100.0 + 1.0
+    assert monitor.seconds("d") == 1.0 + 11.0 + 1.0
+    assert monitor.defense_metrics()["defense/score_s"] == 1000.0
+    assert not monitor._timing
+
+
+def test_total_seconds_is_part_of_the_checkpointed_state() -> None:
+    monitor = TransitionMonitor({"d": FieldDetector()}, capacity=2)
+    monitor.on_write(_batch([1.0], [False]), torch.tensor([0]), frame=0)
+    assert monitor.total_seconds > 0.0
+    restored = TransitionMonitor({"d": FieldDetector()}, capacity=2)
+    restore(restored, state_of(monitor))
+    assert restored.total_seconds == monitor.total_seconds
