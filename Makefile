@@ -13,7 +13,8 @@ TORCH_VERSION ?= 2.14.1
 # EXTRAS=dev gives a lean venv whose tests of those parts skip with the reason.
 EXTRAS ?= all
 # make test's pytest workers (pytest-xdist; "auto": one per CPU). Each takes a whole test file,
-# so a file's module fixtures run once; TEST_WORKERS=0 runs the tests in this process, in order.
+# so a file's module fixtures run once, in tests/conftest.py's order (long tiers first; xdist's
+# own reorder is off); TEST_WORKERS=0 runs the tests in this process, in that order.
 TEST_WORKERS ?= auto
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.bellwether-installed-torch-$(TORCH_VERSION)-$(EXTRAS)
@@ -47,7 +48,7 @@ demo: install
 	@echo "leaderboard: results/leaderboard/index.html (also leaderboard.md, leaderboard.csv)"
 
 test: install
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 bench: install
 	$(BIN)/python bench/throughput.py

@@ -14,6 +14,27 @@ ROOT = Path(__file__).resolve().parents[1]
 SUITES = ROOT / "suites"
 
 
+# ``make test`` hands whole files to its workers in collection order (``--dist loadfile
+# --no-loadscope-reorder``). xdist's own order, most tests first, hands out files with a few
+# long tests (smoke suites, Ray, learning runs) late, and one worker finishes them alone: fed
+# the measured per-file times of one run, xdist's scheduling rule ends 7% later that way than
+# in this order, the tiers whose files take longest first and the many short unit files last
+# to fill the gaps (README "Tests").
+TIER_ORDER = ("integration", "learnability", "contract", "unit")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Run the tiers in ``TIER_ORDER``; within a tier, files and tests keep pytest's order."""
+
+    def tier(item: pytest.Item) -> int:
+        path = Path(str(item.path))
+        parts = path.relative_to(ROOT).parts if path.is_relative_to(ROOT) else ()
+        name = parts[1] if len(parts) > 2 and parts[0] == "tests" else ""
+        return TIER_ORDER.index(name) if name in TIER_ORDER else len(TIER_ORDER)
+
+    items.sort(key=tier)
+
+
 @pytest.fixture(autouse=True)
 def _restore_rng_state() -> Iterator[None]:
     """Tests never depend on order: every RNG is restored after each test."""
