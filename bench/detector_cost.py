@@ -21,12 +21,15 @@ process.
     the detector's own part of it (``TransitionMonitor.seconds``). The share is timed inside
     one run, so the host's drift between runs (±30% over minutes on a shared machine) does not
     enter it; it leaves out the indirect cost (updates a little slower beside the monitor's
-    work), which the ratios include.
+    work), which the ratios include. With ``--own-values`` each detector that reads the DQN
+    loss's y and φ(s) (``ensemble``) also trains, in the same repeats, computing its own: the
+    row "(own y, φ)".
 
 Usage (from the repository root)::
 
     .venv/bin/python bench/detector_cost.py
     .venv/bin/python bench/detector_cost.py --detectors td_residual td_history --repeats 5
+    .venv/bin/python bench/detector_cost.py --detectors ensemble --skip-scan --own-values
 """
 
 from __future__ import annotations
@@ -64,8 +67,11 @@ def quickstart_spec(frames: int, buffer: int | None = None) -> RunSpec:
     return RunSpec.model_validate(fields)
 
 
-def trained_agent(spec: RunSpec, monitor_detectors: list[str] = ()):  # noqa: ANN201
-    """Build and train ``spec``'s agent; returns (agent, split, training seconds)."""
+def trained_agent(spec: RunSpec, monitor_detectors: list[str] = (),  # noqa: ANN201
+                  loss_values: bool = True):
+    """Build and train ``spec``'s agent; returns (agent, split, training seconds). Without
+    ``loss_values`` the loss hands no y and φ(s) to the detectors (``reads_loss_values``):
+    they compute their own."""
     _seed_everything(spec.seed)
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels,
                         spec.env.test_levels, seed=spec.env.level_seed, **spec.env.params)
@@ -73,6 +79,8 @@ def trained_agent(spec: RunSpec, monitor_detectors: list[str] = ()):  # noqa: AN
     if monitor_detectors:
         detectors = {name: build_detector(component(name), agent) for name in monitor_detectors}
         agent.attach_monitor(TransitionMonitor(detectors, agent.config.buffer_size))
+        if not loss_values:
+            agent.loss.expose_values = False
     envs = _training_envs(split, agent.config.num_envs)
     try:
         stats = agent.train(envs, seed=spec.seed * 1000)
@@ -133,22 +141,8 @@ def scan_seconds(agent, name: str) -> float:  # noqa: ANN001
     return time.perf_counter() - start
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--detectors", nargs="+", default=None,
-                        help="detector ids (default: every registered detector)")
-    parser.add_argument("--buffer", type=int, default=100_000)
-    parser.add_argument("--train-frames", type=int, default=20_000)
-    parser.add_argument("--frames", type=int, default=50_000)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--skip-online", action="store_true")
-    args = parser.parse_args()
-    quiet_torchrl()
-    load_builtin_components()
-    names = args.detectors or [entry.name for entry in DETECTORS]
-    set_numerics()   # as every run computes: one thread, subnormals flushed
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, detectors {names}")
-
+def scan_table(names: list[str], args: argparse.Namespace) -> None:
+    """(a): each detector's full-storage scan against the reference pass."""
     agent, split, _ = trained_agent(quickstart_spec(args.train_frames, args.buffer))
     fill_storage(agent, split, args.buffer)
     reference = [reference_pass(agent) for _ in range(args.repeats)]
@@ -159,6 +153,30 @@ def main() -> None:
         seconds = statistics.median(scan_seconds(agent, name) for _ in range(args.repeats))
         print(f"{name:<40} {seconds:8.3f} s   {seconds / ref:5.2f}x")
 
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--detectors", nargs="+", default=None,
+                        help="detector ids (default: every registered detector)")
+    parser.add_argument("--buffer", type=int, default=100_000)
+    parser.add_argument("--train-frames", type=int, default=20_000)
+    parser.add_argument("--frames", type=int, default=50_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip-online", action="store_true")
+    parser.add_argument("--skip-scan", action="store_true")
+    parser.add_argument("--own-values", action="store_true",
+                        help="also train each detector that reads the loss's y and φ(s) "
+                             "computing its own, in the same repeats")
+    args = parser.parse_args()
+    quiet_torchrl()
+    load_builtin_components()
+    names = args.detectors or [entry.name for entry in DETECTORS]
+    set_numerics()   # as every run computes: one thread, subnormals flushed
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, detectors {names}")
+
+    if not args.skip_scan:
+        scan_table(names, args)
+
     if args.skip_online:
         return
     print(f"\n(b) online scoring while training {args.frames:,} frames "
@@ -167,13 +185,19 @@ def main() -> None:
     runs: dict[str, list[float]] = {"none": []}
     shares: dict[str, list[float]] = {}            # the monitor's calls, all in
     detector_shares: dict[str, list[float]] = {}   # of which the detector's own work
+    # (row label, detector, whether the loss hands over y and φ(s))
+    variants = [(name, name, True) for name in names]
+    if args.own_values:
+        variants += [(f"{name} (own y, φ)", name, False) for name in names
+                     if DETECTORS.get(name).cls.reads_loss_values]
     for _ in range(args.repeats):
         runs["none"].append(trained_agent(spec)[2])
-        for name in names:
-            agent, _, seconds = trained_agent(spec, [name])
-            runs.setdefault(name, []).append(seconds)
-            shares.setdefault(name, []).append(agent.monitor.total_seconds / seconds)
-            detector_shares.setdefault(name, []).append(agent.monitor.seconds(name) / seconds)
+        for label, name, loss_values in variants:
+            agent, _, seconds = trained_agent(spec, [name], loss_values)
+            runs.setdefault(label, []).append(seconds)
+            shares.setdefault(label, []).append(agent.monitor.total_seconds / seconds)
+            detector_shares.setdefault(label, []).append(agent.monitor.seconds(name) / seconds)
+    names = [label for label, _, _ in variants]
     base = statistics.median(runs["none"])
     print(f"{'no detectors':<40} {base:8.2f} s   1.00x")
     for name in names:

@@ -42,6 +42,7 @@ from harness.checkpoint import Checkpointer, CheckpointError, LoopState
 from harness.critics import build_q_network
 from harness.critics.heads import DuelingHead, LinearQHead, QNetwork
 from harness.critics.mlp import MLPCritic
+from harness.detectors.base import FEATURES_KEY, TARGET_KEY
 from harness.registry import AGENTS, ComponentConfig
 from harness.regularizers import Regularizer, RegularizerStack, check_regularizers
 
@@ -170,6 +171,9 @@ class DirectDQNLoss(DQNLoss):
         super().__init__(value_network, **kwargs)
         # a tuple: qnet is the actor's submodule already, and is not registered twice
         self._qnet = (qnet,)
+        # set by the agent's attach_monitor: the direct path also writes the TD target and the
+        # body's features into the batch (TARGET_KEY, FEATURES_KEY) for the online detectors
+        self.expose_values = False
         # the one key the actor feeds qnet (the agent's: "observation"); None: not direct
         keys = list(value_network.in_keys)
         self._observation_key = keys[0] if len(keys) == 1 else None
@@ -184,17 +188,33 @@ class DirectDQNLoss(DQNLoss):
         """Q(s, a) ``[B]`` of the online network (with gradients, in its current mode) and the
         TD(0) target ``[B]`` of the estimator, as ``DQNLoss.forward`` pairs them; the direct
         path only. ``tensordict`` is not modified."""
+        return self._action_value_target_features(tensordict, features=False)[:2]
+
+    def _action_value_target_features(
+            self, tensordict: TensorDictBase, *, features: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(Q(s, a), y) as :meth:`action_value_and_target`, and with ``features`` the body's
+        φ(s) ``[B, F]`` of the same pass (the Q-network a :class:`QNetwork`: head(body(s)),
+        the same computation as its forward)."""
+        qnet = self._qnet[0]
+        observation = tensordict.get(self._observation_key)
+        phi = qnet.body(observation) if features else None
+        q = qnet.head(phi) if phi is not None else qnet(observation)
         predicted = _select_action_value(self.action_space, tensordict.get(self.tensor_keys.action),
-                                         self._qnet[0](tensordict.get(self._observation_key)))
+                                         q)
         target = self.value_estimator.value_estimate(
             tensordict, target_params=self.target_value_network_params).squeeze(-1)
-        return predicted, target
+        return predicted, target, phi
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         if not self.direct():
             return super().forward(tensordict)
-        predicted, target = self.action_value_and_target(tensordict)
+        predicted, target, phi = self._action_value_target_features(
+            tensordict, features=self.expose_values)
+        if phi is not None:
+            tensordict.set(TARGET_KEY, target.detach())
+            tensordict.set(FEATURES_KEY, phi.detach())
         with torch.no_grad():
             priority = (predicted - target).pow(2).unsqueeze(-1)
         if tensordict.device is not None:
@@ -334,6 +354,14 @@ class DQNAgent:
         if self._reduces_loss:
             self.loss.reduction = "none"
             self.loss.use_prioritized_weights = False
+        # detectors that need y and φ(s) of each sampled batch (ensemble) read the loss's own,
+        # where they are the values the detector computes: DQN's direct path (plain DQN,
+        # TD(0) target) on a mode-free Q-network (train and eval mode alike)
+        watchers = [*monitor.detectors.values(),
+                    *([monitor.defense.detector] if monitor.defense is not None else [])]
+        if (isinstance(self.loss, DirectDQNLoss) and isinstance(self.qnet, QNetwork)
+                and self._mode_free and any(d.reads_loss_values for d in watchers)):
+            self.loss.expose_values = True
 
     # -- acting ------------------------------------------------------------------------------
 

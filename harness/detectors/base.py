@@ -14,6 +14,10 @@ Capabilities are class attributes:
   stored, after the attack's write-time transform), ``"sample"`` (each sampled batch, before
   the gradient step on it; ``harness.detectors.online``) and ``"hindsight"`` (a batched scan of
   the whole storage at the end of training);
+- ``reads_loss_values``: the detector reads y and φ(s) of a sampled batch
+  (:data:`TARGET_KEY`, :data:`FEATURES_KEY`) when the agent's loss formed them, and computes
+  them itself otherwise; a DQN agent's loss then sets them (``agent.attach_monitor``), where
+  they equal what the detector would compute (a mode-free critic on DQN's direct path);
 - ``deferrable``: given the agent's |δ| of a sampled batch (:data:`RESIDUAL_KEY`), the
   detector's score of that batch and its ``observe_sample`` read only the batch and the
   detector's own state, never the networks of the moment, so the online monitor may run them
@@ -41,6 +45,12 @@ SCAN_CHUNK = 4096
 """Transitions per batch of a full-storage scan."""
 RESIDUAL_KEY = "bellman_residual"
 """Set on a sampled batch's view when the agent's update already computed |δ| of it."""
+TARGET_KEY = "bellman_target"
+"""Set on a sampled batch by the agent's loss, for detectors with ``reads_loss_values``: the TD
+target y [B] the loss regressed Q(s, a) to (DQN's direct path on a mode-free critic only)."""
+FEATURES_KEY = "critic_features"
+"""Set beside :data:`TARGET_KEY`: the online critic body's features φ(s) [B, F] of the batch's
+observations, from the same forward pass as the loss's Q(s, a), detached."""
 
 
 def without_labels(batch: TensorDictBase) -> TensorDictBase:
@@ -68,6 +78,7 @@ class Detector:
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete", "continuous"})
     scores_at: ClassVar[frozenset[str]] = frozenset({"write", "sample", "hindsight"})
     deferrable: ClassVar[bool] = False
+    reads_loss_values: ClassVar[bool] = False
 
     def __init__(self, config: Any, agent: Any) -> None:
         self.config = config

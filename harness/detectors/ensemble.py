@@ -28,9 +28,10 @@ where ``oob`` got 0.92). The spread does rise on states the buffer rarely holds 
 the state_trigger backdoor).
 
 Cost per sampled batch: a forward of the body on s and of the online and target networks on
-s′ for y (computed once for the batch's score and its training), the K heads (one grouped
-matmul per layer, :class:`EnsembleMLP`), and on every ``train_every``-th batch one gradient
-step of the heads. ``fit`` tops the training up on uniformly drawn
+s′ for y (computed once for the batch's score and its training; a DQN agent's loss hands over
+its own y and φ(s) instead, ``reads_loss_values``, where they are the same values), the K heads
+(one grouped matmul per layer, :class:`EnsembleMLP`), and on every ``train_every``-th batch one
+gradient step of the heads. ``fit`` tops the training up on uniformly drawn
 storage batches when the online training saw fewer than ``fit_steps`` × ``fit_batch``
 transitions (a hindsight-only use).
 """
@@ -47,7 +48,7 @@ from pydantic import Field
 from tensordict import TensorDictBase
 from torch import nn
 
-from harness.detectors.base import Detector
+from harness.detectors.base import FEATURES_KEY, TARGET_KEY, Detector
 from harness.detectors.td_history import action_indices, require_discrete_actions
 from harness.registry import DETECTORS, ComponentConfig
 
@@ -162,6 +163,7 @@ class EnsembleDetector(Detector):
     """Out-of-bag TD residual of K bootstrapped Q heads on the critic's features (or their std)."""
 
     needs_q_values: ClassVar[bool] = True
+    reads_loss_values: ClassVar[bool] = True
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete"})
     checkpoint_attrs: ClassVar[tuple[str, ...]] = (
         "heads", "optimizer", "steps", "trained_rows", "_sampled", "_generator")
@@ -194,10 +196,14 @@ class EnsembleDetector(Detector):
             body.train(was_training)
 
     def _features_and_target(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """(φ(s), y) of ``batch``. The monitor scores a sampled batch and then calls
-        ``observe_sample`` on it with the networks unchanged, so the pair computed for the
-        score is kept for the training step (recognised by its ``"index"`` tensor, which the
-        label-free views of one batch share, and by the agent's update count)."""
+        """(φ(s), y) of ``batch``: the agent's loss's own when it set them on a sampled batch
+        (:data:`FEATURES_KEY`, :data:`TARGET_KEY`). The monitor scores a sampled batch and
+        then calls ``observe_sample`` on it with the networks unchanged, so the pair computed
+        for the score is kept for the training step (recognised by its ``"index"`` tensor,
+        which the label-free views of one batch share, and by the agent's update count)."""
+        features, target = batch.get(FEATURES_KEY, None), batch.get(TARGET_KEY, None)
+        if features is not None and target is not None:
+            return features, target
         index = batch.get("index", None)
         updates = getattr(self.agent, "updates_done", None)
         if index is not None and index is self._cached_index and updates == self._cached_at:
@@ -245,7 +251,9 @@ class EnsembleDetector(Detector):
     @torch.no_grad()
     def _score(self, batch: TensorDictBase) -> torch.Tensor:
         if self.config.score == "std":
-            return self._head_values(self.features(batch), batch).std(dim=0)
+            features = batch.get(FEATURES_KEY, None)
+            features = self.features(batch) if features is None else features
+            return self._head_values(features, batch).std(dim=0)
         features, target = self._features_and_target(batch)
         values = self._head_values(features, batch)
         index = batch.get("index", None)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
 import torch
@@ -27,6 +28,7 @@ from harness.detectors import (
     shrunk_covariance,
     td_target,
 )
+from harness.detectors.base import FEATURES_KEY, TARGET_KEY
 from harness.detectors.online import RESIDUAL_KEY, TransitionMonitor
 from harness.registry import DETECTORS, load_builtin_components
 
@@ -314,3 +316,106 @@ def test_action_index_detectors_refuse_continuous_action_agents(name: str) -> No
     entry = DETECTORS.get(name)
     with pytest.raises(TypeError, match="discrete-action agent"):
         entry.cls(entry.parse({}), ContinuousAgent())
+
+
+# -- the loss's y and φ(s), read by ensemble -------------------------------------------------
+
+
+def _monitored_dqn(detectors: list[str], *, train_every: int = 1, **params: object
+                   ) -> tuple[Any, TransitionMonitor]:
+    from harness.agents.dqn import DQNAgent, DQNConfig
+    from harness.critics.mlp import MLPCritic, MLPCriticConfig
+    from harness.regularizers import build_regularizers
+    from harness.suite import ComponentSpec
+
+    regularizers = [ComponentSpec(id=name, label=name, params={})
+                    for name in params.pop("regularizers", [])]
+    torch.manual_seed(0)
+    agent = DQNAgent(DQNConfig(batch_size=16, learning_starts=0, target_update_frames=20,
+                               **params),
+                     MLPCritic(MLPCriticConfig(hidden=[16, 8]), (3,)), (3,), 2,
+                     total_frames=1_000, seed=0, regularizers=build_regularizers(regularizers))
+    built = {}
+    for name in detectors:
+        entry = DETECTORS.get(name)
+        built[name] = entry.cls(entry.parse({"train_every": train_every}
+                                            if name == "ensemble" else {}), agent)
+    monitor = TransitionMonitor(built, agent.config.buffer_size)
+    agent.attach_monitor(monitor)
+    return agent, monitor
+
+
+def _written(seed: int, rows: int = 64) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    terminated = torch.rand(rows, 1, generator=g) < 0.2
+    return TensorDict({
+        "observation": torch.randn(rows, 3, generator=g),
+        "action": torch.randint(0, 2, (rows,), generator=g),
+        "next": {"observation": torch.randn(rows, 3, generator=g),
+                 "reward": torch.randn(rows, 1, generator=g),
+                 "terminated": terminated, "truncated": torch.zeros_like(terminated),
+                 "done": terminated.clone()},
+    }, batch_size=[rows])
+
+
+@pytest.mark.parametrize(("detectors", "params", "expected"), [
+    (["ensemble"], {}, True),
+    (["td_residual", "ensemble"], {"dueling": True}, True),
+    (["td_residual", "td_history", "model_consistency"], {}, False),
+    (["ensemble"], {"regularizers": ["dropout"]}, False),        # not mode-free
+])
+def test_the_loss_hands_over_y_and_features_only_where_a_detector_reads_them(
+        detectors: list[str], params: dict, expected: bool) -> None:
+    agent, _ = _monitored_dqn(detectors, **params)
+    assert agent.loss.expose_values is expected
+    batch = _written(1)
+    agent.loss(batch)
+    assert (TARGET_KEY in batch.keys()) is expected
+    assert (FEATURES_KEY in batch.keys()) is expected
+
+
+def test_double_dqn_s_loss_hands_over_nothing() -> None:
+    agent, _ = _monitored_dqn(["ensemble"], double=True)
+    batch = _written(1)
+    agent.loss(batch)
+    assert TARGET_KEY not in batch.keys()
+
+
+@pytest.mark.parametrize("params", [{}, {"n_step": 3}], ids=["dqn", "n_step"])
+def test_ensemble_on_the_loss_s_values_learns_and_scores_as_on_its_own(
+        params: dict, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same training with the handed-over y and φ(s) and with the detector computing
+    them: bit-identical heads, agent and scores, and the handed-over run never recomputes
+    the target of a sampled batch."""
+    import harness.detectors.ensemble as ensemble_module
+
+    calls = []
+    real = ensemble_module.td_target
+    monkeypatch.setattr(ensemble_module, "td_target",
+                        lambda agent, batch: calls.append(batch.batch_size) or real(agent, batch))
+    runs = []
+    for handed_over in (True, False):
+        agent, monitor = _monitored_dqn(["ensemble"], **params)
+        agent.loss.expose_values = handed_over
+        torch.manual_seed(3)
+        calls.clear()
+        for seed in range(3):
+            written = _written(seed, rows=32).unsqueeze(0)   # [num_envs = 1, T]
+            agent.write(written)
+            for _ in range(8):
+                agent.update()
+        monitor.flush()
+        detector = monitor.detectors["ensemble"]
+        probe = agent.buffer.storage[torch.arange(40)]
+        probe.set("index", torch.arange(40))
+        runs.append((list(calls), [p.detach().clone() for p in detector.heads.parameters()],
+                     [p.detach().clone() for p in agent.qnet.parameters()],
+                     detector.score(probe), detector.steps))
+    (over_calls, over_heads, over_agent, over_scores, steps), (own_calls, *own) = runs
+    if params.get("n_step", 1) == 1:
+        assert over_calls == [torch.Size([32])] * 3      # the three writes only
+    assert len(own_calls) > len(over_calls)
+    assert steps == 24
+    assert all(torch.equal(a, b) for a, b in zip(over_heads, own[0], strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(over_agent, own[1], strict=True))
+    assert torch.equal(over_scores, own[2])

@@ -8,7 +8,8 @@ TorchRL's own code computes from the same loss, batch and parameters, exactly (`
 value targets through the things that change the target parameters or how the network computes
 (updates and hard target syncs, n-step returns, a dueling head, train-mode dropout and spectral
 norm, a reset, replaced target tensors, eval mode, a checkpoint restore), and losses, gradients
-and ``td_error`` through the same setups, priority weights, ``reduction="none"`` and smooth L1.
+and ``td_error`` through the same setups, priority weights, ``reduction="none"`` and smooth L1;
+and the same with the TD target and features written out for the online detectors.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from harness.agents import DQNAgent, DQNConfig
 from harness.agents.dqn import DirectDQNLoss, TargetForwardTD0, mode_free
 from harness.checkpoint import restore, state_of
 from harness.critics import MLPCritic, MLPCriticConfig
+from harness.detectors.base import FEATURES_KEY, TARGET_KEY
 from harness.regularizers import build_regularizers
 from harness.suite import ComponentSpec
 
@@ -275,3 +277,35 @@ def test_training_takes_the_same_steps_as_with_dqn_loss_s_forward(params: dict) 
     assert losses[0] == losses[1]
     if params:
         assert priorities[0] == priorities[1]
+
+
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+@pytest.mark.parametrize("setup", SETUPS[:4], ids=SETUP_IDS[:4])
+def test_exposing_the_target_and_features_leaves_the_loss_as_it_was(setup: dict,
+                                                                     reduction: str) -> None:
+    """With ``expose_values`` (an online ``ensemble`` detector) the direct forward computes
+    Q as head(body(s)) and writes y and φ(s) into the batch: the loss, its gradients and
+    ``td_error`` are bit-identical, and the written values are the loss's own."""
+    agent = make_agent(**setup)
+    train(agent, 5)
+    agent.loss.reduction = reduction
+    batch = transitions(n_step=setup.get("n_step", 1))
+    state = copy.deepcopy(agent.loss.state_dict())
+    plain_batch, exposed_batch = batch.clone(), batch.clone()
+    plain = loss_and_grads(agent, agent.loss, plain_batch, state)
+    agent.loss.expose_values = True
+    exposed = loss_and_grads(agent, agent.loss, exposed_batch, state)
+    assert torch.equal(plain[0], exposed[0])
+    assert all(torch.equal(a, b) for a, b in zip(plain[1], exposed[1], strict=True))
+    assert torch.equal(plain[2], exposed[2])
+    assert TARGET_KEY not in plain_batch.keys() and FEATURES_KEY not in plain_batch.keys()
+    with torch.no_grad():
+        predicted, target = agent.loss.action_value_and_target(batch)
+        features = agent.qnet.body(batch["observation"])
+    assert torch.equal(exposed_batch[TARGET_KEY], target)
+    assert torch.equal(exposed_batch[FEATURES_KEY], features)
+    assert not exposed_batch[TARGET_KEY].requires_grad
+    assert not exposed_batch[FEATURES_KEY].requires_grad
+    # the written target is the one the loss regressed to: |y − Q(s, a)|² is its td_error
+    assert torch.equal((predicted - exposed_batch[TARGET_KEY]).pow(2).unsqueeze(-1),
+                       exposed[2])
