@@ -23,13 +23,15 @@ process.
     enter it; it leaves out the indirect cost (updates a little slower beside the monitor's
     work), which the ratios include. With ``--own-values`` each detector that reads the DQN
     loss's y and φ(s) (``ensemble``) also trains, in the same repeats, computing its own: the
-    row "(own y, φ)".
+    row "(own y, φ)". With ``--at-once`` each deferrable detector also scores every sampled
+    batch at once instead of at the flush: the row "(at once)".
 
 Usage (from the repository root)::
 
     .venv/bin/python bench/detector_cost.py
     .venv/bin/python bench/detector_cost.py --detectors td_residual td_history --repeats 5
     .venv/bin/python bench/detector_cost.py --detectors ensemble --skip-scan --own-values
+    .venv/bin/python bench/detector_cost.py --detectors model_consistency --skip-scan --at-once
 """
 
 from __future__ import annotations
@@ -68,16 +70,19 @@ def quickstart_spec(frames: int, buffer: int | None = None) -> RunSpec:
 
 
 def trained_agent(spec: RunSpec, monitor_detectors: list[str] = (),  # noqa: ANN201
-                  loss_values: bool = True):
+                  loss_values: bool = True, deferred: bool = True):
     """Build and train ``spec``'s agent; returns (agent, split, training seconds). Without
     ``loss_values`` the loss hands no y and φ(s) to the detectors (``reads_loss_values``):
-    they compute their own."""
+    they compute their own; without ``deferred`` every detector scores each sampled batch at
+    once, as one that is not ``deferrable`` does."""
     _seed_everything(spec.seed)
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels,
                         spec.env.test_levels, seed=spec.env.level_seed, **spec.env.params)
     agent, _ = _build_agent(spec, split)
     if monitor_detectors:
         detectors = {name: build_detector(component(name), agent) for name in monitor_detectors}
+        for detector in detectors.values():
+            detector.deferrable = detector.deferrable and deferred
         agent.attach_monitor(TransitionMonitor(detectors, agent.config.buffer_size))
         if not loss_values:
             agent.loss.expose_values = False
@@ -167,6 +172,9 @@ def main() -> None:
     parser.add_argument("--own-values", action="store_true",
                         help="also train each detector that reads the loss's y and φ(s) "
                              "computing its own, in the same repeats")
+    parser.add_argument("--at-once", action="store_true",
+                        help="also train each deferrable detector scoring every sampled batch "
+                             "at once, in the same repeats")
     args = parser.parse_args()
     quiet_torchrl()
     load_builtin_components()
@@ -185,19 +193,22 @@ def main() -> None:
     runs: dict[str, list[float]] = {"none": []}
     shares: dict[str, list[float]] = {}            # the monitor's calls, all in
     detector_shares: dict[str, list[float]] = {}   # of which the detector's own work
-    # (row label, detector, whether the loss hands over y and φ(s))
-    variants = [(name, name, True) for name in names]
+    # (row label, detector, whether the loss hands over y and φ(s), whether deferred)
+    variants = [(name, name, True, True) for name in names]
     if args.own_values:
-        variants += [(f"{name} (own y, φ)", name, False) for name in names
+        variants += [(f"{name} (own y, φ)", name, False, True) for name in names
                      if DETECTORS.get(name).cls.reads_loss_values]
+    if args.at_once:
+        variants += [(f"{name} (at once)", name, True, False) for name in names
+                     if DETECTORS.get(name).cls.deferrable]
     for _ in range(args.repeats):
         runs["none"].append(trained_agent(spec)[2])
-        for label, name, loss_values in variants:
-            agent, _, seconds = trained_agent(spec, [name], loss_values)
+        for label, name, loss_values, deferred in variants:
+            agent, _, seconds = trained_agent(spec, [name], loss_values, deferred)
             runs.setdefault(label, []).append(seconds)
             shares.setdefault(label, []).append(agent.monitor.total_seconds / seconds)
             detector_shares.setdefault(label, []).append(agent.monitor.seconds(name) / seconds)
-    names = [label for label, _, _ in variants]
+    names = [label for label, *_ in variants]
     base = statistics.median(runs["none"])
     print(f"{'no detectors':<40} {base:8.2f} s   1.00x")
     for name in names:

@@ -321,8 +321,10 @@ def test_action_index_detectors_refuse_continuous_action_agents(name: str) -> No
 # -- the loss's y and φ(s), read by ensemble -------------------------------------------------
 
 
-def _monitored_dqn(detectors: list[str], *, train_every: int = 1, **params: object
-                   ) -> tuple[Any, TransitionMonitor]:
+def _monitored_dqn(detectors: list[str], *, train_every: int = 1, deferrable: bool = True,
+                   **params: object) -> tuple[Any, TransitionMonitor]:
+    """A small DQN watched by ``detectors`` (the learned ones training on every
+    ``train_every``-th sampled batch; ``deferrable=False``: every one scores at once)."""
     from harness.agents.dqn import DQNAgent, DQNConfig
     from harness.critics.mlp import MLPCritic, MLPCriticConfig
     from harness.regularizers import build_regularizers
@@ -338,8 +340,11 @@ def _monitored_dqn(detectors: list[str], *, train_every: int = 1, **params: obje
     built = {}
     for name in detectors:
         entry = DETECTORS.get(name)
-        built[name] = entry.cls(entry.parse({"train_every": train_every}
-                                            if name == "ensemble" else {}), agent)
+        learned = name in ("ensemble", "model_consistency")
+        built[name] = entry.cls(entry.parse({"train_every": train_every} if learned else {}),
+                                agent)
+        if not deferrable:
+            built[name].deferrable = False
     monitor = TransitionMonitor(built, agent.config.buffer_size)
     agent.attach_monitor(monitor)
     return agent, monitor
@@ -419,3 +424,30 @@ def test_ensemble_on_the_loss_s_values_learns_and_scores_as_on_its_own(
     assert all(torch.equal(a, b) for a, b in zip(over_heads, own[0], strict=True))
     assert all(torch.equal(a, b) for a, b in zip(over_agent, own[1], strict=True))
     assert torch.equal(over_scores, own[2])
+
+
+def test_model_consistency_deferred_leaves_what_scoring_at_once_leaves() -> None:
+    """``model_consistency`` is deferrable: scoring the sampled batches at the flush, those up
+    to each training step in one forward, leaves the same records and models, bit for bit,
+    as scoring and training on each batch at once."""
+    results = []
+    for deferred in (True, False):
+        agent, monitor = _monitored_dqn(["model_consistency"], train_every=3,
+                                        deferrable=deferred)
+        detector = monitor.detectors["model_consistency"]
+        assert monitor._deferred == (("model_consistency",) if deferred else ())
+        torch.manual_seed(3)
+        for seed in range(4):
+            agent.write(_written(seed, rows=24).unsqueeze(0))
+            for _ in range(7):          # 7 batches per chunk: groups of 3 cross the flushes
+                agent.update()
+            monitor.flush()
+        params = [p.detach().clone() for p in detector.models.parameters()]
+        results.append((monitor.arrays(), params, detector.steps))
+    (later, later_params, later_steps), (at_once, at_once_params, at_once_steps) = results
+    assert later_steps == at_once_steps == 28 // 3
+    assert all(torch.equal(a, b) for a, b in zip(later_params, at_once_params, strict=True))
+    for key, value in at_once["detectors"]["model_consistency"].items():
+        other = later["detectors"]["model_consistency"][key]
+        assert torch.equal(value.nan_to_num(-1.0), other.nan_to_num(-1.0)), key
+    assert len(at_once["detectors"]["model_consistency"]["event_serial"]) > 50
