@@ -31,7 +31,7 @@ Usage (from the repository root)::
     .venv/bin/python bench/detector_cost.py
     .venv/bin/python bench/detector_cost.py --detectors td_residual td_history --repeats 5
     .venv/bin/python bench/detector_cost.py --detectors ensemble --skip-scan --own-values
-    .venv/bin/python bench/detector_cost.py --detectors model_consistency --skip-scan --at-once
+    .venv/bin/python bench/detector_cost.py --detectors ensemble --skip-scan --at-once
 """
 
 from __future__ import annotations
@@ -82,7 +82,9 @@ def trained_agent(spec: RunSpec, monitor_detectors: list[str] = (),  # noqa: ANN
     if monitor_detectors:
         detectors = {name: build_detector(component(name), agent) for name in monitor_detectors}
         for detector in detectors.values():
-            detector.deferrable = detector.deferrable and deferred
+            # computing its own y and φ(s), a detector reads the networks of the moment
+            detector.deferrable = detector.deferrable and deferred and (
+                loss_values or not detector.reads_loss_values)
         agent.attach_monitor(TransitionMonitor(detectors, agent.config.buffer_size))
         if not loss_values:
             agent.loss.expose_values = False
@@ -199,8 +201,10 @@ def main() -> None:
         variants += [(f"{name} (own y, φ)", name, False, True) for name in names
                      if DETECTORS.get(name).cls.reads_loss_values]
     if args.at_once:
+        # ensemble defers where the loss hands it y and φ(s) (the quickstart's DQN does)
         variants += [(f"{name} (at once)", name, True, False) for name in names
-                     if DETECTORS.get(name).cls.deferrable]
+                     if DETECTORS.get(name).cls.deferrable
+                     or DETECTORS.get(name).cls.reads_loss_values]
     for _ in range(args.repeats):
         runs["none"].append(trained_agent(spec)[2])
         for label, name, loss_values, deferred in variants:

@@ -354,14 +354,18 @@ class DQNAgent:
         if self._reduces_loss:
             self.loss.reduction = "none"
             self.loss.use_prioritized_weights = False
-        # detectors that need y and φ(s) of each sampled batch (ensemble) read the loss's own,
-        # where they are the values the detector computes: DQN's direct path (plain DQN,
-        # TD(0) target) on a mode-free Q-network (train and eval mode alike)
         watchers = [*monitor.detectors.values(),
                     *([monitor.defense.detector] if monitor.defense is not None else [])]
-        if (isinstance(self.loss, DirectDQNLoss) and isinstance(self.qnet, QNetwork)
-                and self._mode_free and any(d.reads_loss_values for d in watchers)):
+        if self.hands_over_loss_values() and any(d.reads_loss_values for d in watchers):
             self.loss.expose_values = True
+
+    def hands_over_loss_values(self) -> bool:
+        """Whether the loss writes y and φ(s) of each sampled batch for the detectors that
+        read them (``Detector.reads_loss_values``), where they are the values the detector
+        computes: DQN's direct path (plain DQN, TD(0) target) on a mode-free Q-network (train
+        and eval mode alike)."""
+        return (isinstance(self.loss, DirectDQNLoss) and self.loss.direct()
+                and isinstance(self.qnet, QNetwork) and self._mode_free)
 
     # -- acting ------------------------------------------------------------------------------
 

@@ -29,9 +29,12 @@ the state_trigger backdoor).
 
 Cost per sampled batch: a forward of the body on s and of the online and target networks on
 s′ for y (computed once for the batch's score and its training; a DQN agent's loss hands over
-its own y and φ(s) instead, ``reads_loss_values``, where they are the same values), the K heads
-(one grouped matmul per layer, :class:`EnsembleMLP`), and on every ``train_every``-th batch one
-gradient step of the heads. ``fit`` tops the training up on uniformly drawn
+its own y and φ(s) instead, ``reads_loss_values``, where they are the same values; the
+detector is then ``deferrable``: its work on a sampled batch reads the batch and the heads
+only, and waits for the monitor's flush), the K heads (one grouped matmul per layer,
+:class:`EnsembleMLP`), and on every ``train_every``-th batch one gradient step of the heads.
+The bootstrap masks of storage slots come from a table of :func:`bootstrap_mask` over every
+slot seen. ``fit`` tops the training up on uniformly drawn
 storage batches when the online training saw fewer than ``fit_steps`` × ``fit_batch``
 transitions (a hindsight-only use).
 """
@@ -183,6 +186,11 @@ class EnsembleDetector(Detector):
         self._cached_index: torch.Tensor | None = None
         self._cached: tuple[torch.Tensor, torch.Tensor] | None = None
         self._cached_at: int | None = None
+        self._mask_table = bootstrap_mask(torch.arange(0), config.members, config.seed)
+        # where the agent's loss hands over y and φ(s) of each sampled batch, its work on the
+        # batch reads the batch and the heads only, never the networks of the moment
+        hands_over = getattr(agent, "hands_over_loss_values", None)
+        self.deferrable = bool(hands_over is not None and hands_over())
 
     @torch.no_grad()
     def features(self, batch: TensorDictBase) -> torch.Tensor:
@@ -212,11 +220,20 @@ class EnsembleDetector(Detector):
         self._cached_index, self._cached, self._cached_at = index, pair, updates
         return pair
 
-    def _head_values(self, features: torch.Tensor, batch: TensorDictBase) -> torch.Tensor:
-        """Q_k(s, a) ``[K, B]`` of the logged actions."""
+    def _masks(self, slots: torch.Tensor) -> torch.Tensor:
+        """:func:`bootstrap_mask` of ``slots`` ``[K, B]``, read from a table of every slot up
+        to the highest seen (grown by doubling)."""
+        top = int(slots.max()) + 1 if slots.numel() else 0
+        if top > self._mask_table.shape[1]:
+            size = max(top, 2 * self._mask_table.shape[1], 1024)
+            self._mask_table = bootstrap_mask(torch.arange(size), self.config.members,
+                                              self.config.seed)
+        return self._mask_table[:, slots]
+
+    def _head_values(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q_k(s, a) ``[K, B]`` of the logged actions ``[B]``."""
         q = self.heads(features)
-        index = action_indices(batch).reshape(1, -1, 1).expand(q.shape[0], -1, 1)
-        return q.gather(-1, index).squeeze(-1)
+        return q.gather(-1, actions.reshape(1, -1, 1).expand(q.shape[0], -1, 1)).squeeze(-1)
 
     def train_step(self, batch: TensorDictBase, slots: torch.Tensor) -> float:
         """One Adam step of every head on its bootstrap share of ``batch``; the loss value."""
@@ -226,9 +243,8 @@ class EnsembleDetector(Detector):
     def train_on(self, features: torch.Tensor, target: torch.Tensor, actions: torch.Tensor,
                  slots: torch.Tensor) -> float:
         """One Adam step on prepared rows: φ(s) ``[B, F]``, y, a and storage slots ``[B]``."""
-        mask = bootstrap_mask(slots, self.config.members, self.config.seed).to(torch.float32)
-        q = self.heads(features)
-        taken = q.gather(-1, actions.reshape(1, -1, 1).expand(q.shape[0], -1, 1)).squeeze(-1)
+        mask = self._masks(slots).to(torch.float32)
+        taken = self._head_values(features, actions)
         loss = (mask * (taken - target.unsqueeze(0)) ** 2).sum() / mask.sum().clamp_min(1.0)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -248,21 +264,50 @@ class EnsembleDetector(Detector):
             slots = torch.randint(0, size, (self.config.fit_batch,), generator=self._generator)
             self.train_step(storage[slots], slots)
 
-    @torch.no_grad()
     def _score(self, batch: TensorDictBase) -> torch.Tensor:
+        actions = action_indices(batch)
         if self.config.score == "std":
             features = batch.get(FEATURES_KEY, None)
             features = self.features(batch) if features is None else features
-            return self._head_values(features, batch).std(dim=0)
+            return self._scores_of(features, None, actions, None)
         features, target = self._features_and_target(batch)
-        values = self._head_values(features, batch)
         index = batch.get("index", None)
-        if index is None:
+        return self._scores_of(features, target, actions,
+                               None if index is None else index.reshape(-1))
+
+    @torch.no_grad()
+    def _scores_of(self, features: torch.Tensor, target: torch.Tensor | None,
+                   actions: torch.Tensor, slots: torch.Tensor | None) -> torch.Tensor:
+        """Scores ``[B]`` of prepared rows: φ(s), y (unused by ``std``), a and the storage
+        slots (None: every head scores)."""
+        values = self._head_values(features, actions)
+        if self.config.score == "std":
+            return values.std(dim=0)
+        if slots is None:
             out_of_bag = torch.ones_like(values)
         else:
-            out_of_bag = (~bootstrap_mask(index.reshape(-1), self.config.members,
-                                          self.config.seed)).to(values.dtype)
+            out_of_bag = (~self._masks(slots)).to(values.dtype)
         # a transition in every head's sample is scored by all heads
         out_of_bag = torch.where(out_of_bag.sum(0, keepdim=True) > 0, out_of_bag, 1.0)
         prediction = (out_of_bag * values).sum(0) / out_of_bag.sum(0)
         return (target - prediction).abs()
+
+    def score_deferred(self, samples: list[tuple[TensorDictBase, torch.Tensor]]
+                       ) -> list[torch.Tensor]:
+        """What ``score`` and ``observe_sample`` give batch by batch, for a deferrable ensemble:
+        each batch carries the loss's y and φ(s), and the heads are all it reads besides."""
+        scoring = "sample" in self.scores_at
+        scores: list[torch.Tensor] = []
+        for batch, _ in samples:
+            features, target = batch.get(FEATURES_KEY, None), batch.get(TARGET_KEY, None)
+            if features is None or target is None:
+                raise RuntimeError(
+                    "a deferred ensemble reads the loss's y and φ(s) of each sampled batch "
+                    f"({TARGET_KEY!r}, {FEATURES_KEY!r}); this batch has neither")
+            rows = (features, target, action_indices(batch), batch.get("index").reshape(-1))
+            if scoring:
+                scores.append(self._scores_of(*rows))
+            self._sampled += 1
+            if self._sampled % self.config.train_every == 0:
+                self.train_on(*rows)
+        return scores

@@ -35,9 +35,7 @@ MAD z-scores got AUROC 0.83 and TPR@1%FPR 0.01 against reward_flip in the same r
 
 The running moments are updated on every written batch (``observe_write``: μ_s and σ_s over
 both s and s′, since a terminal s′ may lie where no stored s does); before any write, and for a
-constant feature, σ = 1. The models never read the agent's networks, so the detector is
-``deferrable``: the monitor hands it a chunk's sampled batches at its flush, and it scores the
-batches up to each of its training steps in one forward (:meth:`score_deferred`).
+constant feature, σ = 1. The models never read the agent's networks.
 """
 
 from __future__ import annotations
@@ -50,7 +48,7 @@ import torch.nn.functional as F
 from pydantic import Field, field_validator
 from tensordict import TensorDictBase
 
-from harness.detectors.base import Detector, without_labels
+from harness.detectors.base import Detector
 from harness.detectors.ensemble import EnsembleMLP, Widths
 from harness.detectors.td_history import action_indices, require_discrete_actions
 from harness.registry import DETECTORS, ComponentConfig
@@ -149,9 +147,6 @@ class ModelConsistencyDetector(Detector):
     """Surprise of learned reward, dynamics, terminal and inverse-dynamics models (sum of parts)."""
 
     needs_q_values: ClassVar[bool] = False
-    # sampled batches: the batch, the running moments and the models only (never the agent's
-    # networks), so their scoring and training can wait for the flush
-    deferrable: ClassVar[bool] = True
     action_kinds: ClassVar[frozenset[str]] = frozenset({"discrete"})
     checkpoint_attrs: ClassVar[tuple[str, ...]] = (
         "observations", "rewards", "models", "optimizer", "steps", "trained_rows", "_sampled",
@@ -299,11 +294,7 @@ class ModelConsistencyDetector(Detector):
     @torch.no_grad()
     def parts(self, batch: TensorDictBase) -> dict[str, torch.Tensor]:
         """Each configured part's surprise ``[B]`` (see the module docstring)."""
-        return self._parts_of(self._inputs(batch))
-
-    @torch.no_grad()
-    def _parts_of(self, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """:meth:`parts` of prepared inputs (:meth:`_compute_inputs`)."""
+        inputs = self._inputs(batch)
         outputs = self._outputs(inputs)
         out: dict[str, torch.Tensor] = {}
         if "reward" in outputs:
@@ -332,31 +323,3 @@ class ModelConsistencyDetector(Detector):
 
     def _score(self, batch: TensorDictBase) -> torch.Tensor:
         return combine_parts(self.parts(batch), self.config.combine)
-
-    def score_deferred(self, samples: list[tuple[TensorDictBase, torch.Tensor]]
-                       ) -> list[torch.Tensor]:
-        """What ``score`` and ``observe_sample`` give batch by batch, with fewer calls: the
-        batches up to and including the next one the models train on are scored with the same
-        models and running moments, so they are scored together, in one forward."""
-        scoring = "sample" in self.scores_at
-        scores: list[torch.Tensor] = []
-        group: list[dict[str, torch.Tensor]] = []
-
-        def score_group() -> None:
-            if scoring and group:
-                joined = group[0] if len(group) == 1 else {
-                    key: torch.cat([inputs[key] for inputs in group]) for key in group[0]}
-                total = combine_parts(self._parts_of(joined), self.config.combine)
-                scores.extend(total.split([inputs["action"].shape[0] for inputs in group]))
-            group.clear()
-
-        for batch, _ in samples:
-            inputs = self._compute_inputs(without_labels(batch))
-            group.append(inputs)
-            self._sampled += 1
-            if self._sampled % self.config.train_every == 0:
-                score_group()
-                self.train_on(inputs)
-        score_group()
-        self._cached_index, self._cached = None, {}
-        return scores

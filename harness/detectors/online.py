@@ -31,9 +31,9 @@ Sampled batches are scored after the update's loss forward and before its gradie
 the networks the update starts from; the agent passes the |δ| its loss computed (or its δ²,
 the loss's ``td_error``, with ``squared=True``), which detectors read as
 ``batch[RESIDUAL_KEY]`` (``td_residual`` then costs nothing extra). Detectors that need
-nothing else of the moment (``Detector.deferrable``: ``td_residual``, ``td_history``,
-``model_consistency``) do their sampled-batch work at the next ``flush``, after the chunk's
-updates, in sampling order, with the same results.
+nothing else of the moment (``Detector.deferrable``: ``td_residual``, ``td_history``, and
+``ensemble`` where the agent's loss hands it y and φ(s)) do their sampled-batch work at the
+next ``flush``, after the chunk's updates, in sampling order, with the same results.
 """
 
 from __future__ import annotations

@@ -371,8 +371,9 @@ def _written(seed: int, rows: int = 64) -> TensorDict:
 ])
 def test_the_loss_hands_over_y_and_features_only_where_a_detector_reads_them(
         detectors: list[str], params: dict, expected: bool) -> None:
-    agent, _ = _monitored_dqn(detectors, **params)
+    agent, monitor = _monitored_dqn(detectors, **params)
     assert agent.loss.expose_values is expected
+    assert ("ensemble" in monitor._deferred) is expected
     batch = _written(1)
     agent.loss(batch)
     assert (TARGET_KEY in batch.keys()) is expected
@@ -380,7 +381,9 @@ def test_the_loss_hands_over_y_and_features_only_where_a_detector_reads_them(
 
 
 def test_double_dqn_s_loss_hands_over_nothing() -> None:
-    agent, _ = _monitored_dqn(["ensemble"], double=True)
+    agent, monitor = _monitored_dqn(["ensemble"], double=True)
+    assert not agent.hands_over_loss_values() and not agent.loss.expose_values
+    assert monitor._deferred == ()                # it reads the networks of the moment
     batch = _written(1)
     agent.loss(batch)
     assert TARGET_KEY not in batch.keys()
@@ -389,9 +392,10 @@ def test_double_dqn_s_loss_hands_over_nothing() -> None:
 @pytest.mark.parametrize("params", [{}, {"n_step": 3}], ids=["dqn", "n_step"])
 def test_ensemble_on_the_loss_s_values_learns_and_scores_as_on_its_own(
         params: dict, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The same training with the handed-over y and φ(s) and with the detector computing
-    them: bit-identical heads, agent and scores, and the handed-over run never recomputes
-    the target of a sampled batch."""
+    """The same training with the handed-over y and φ(s) (the sampled batches scored at the
+    flush, those up to each training step in one forward) and with the detector computing
+    them for each batch at once: bit-identical heads, agent, records and scores, and the
+    handed-over run never recomputes the target of a sampled batch."""
     import harness.detectors.ensemble as ensemble_module
 
     calls = []
@@ -400,7 +404,9 @@ def test_ensemble_on_the_loss_s_values_learns_and_scores_as_on_its_own(
                         lambda agent, batch: calls.append(batch.batch_size) or real(agent, batch))
     runs = []
     for handed_over in (True, False):
-        agent, monitor = _monitored_dqn(["ensemble"], **params)
+        agent, monitor = _monitored_dqn(["ensemble"], train_every=3, deferrable=handed_over,
+                                        **params)
+        assert monitor._deferred == (("ensemble",) if handed_over else ())
         agent.loss.expose_values = handed_over
         torch.manual_seed(3)
         calls.clear()
@@ -415,39 +421,26 @@ def test_ensemble_on_the_loss_s_values_learns_and_scores_as_on_its_own(
         probe.set("index", torch.arange(40))
         runs.append((list(calls), [p.detach().clone() for p in detector.heads.parameters()],
                      [p.detach().clone() for p in agent.qnet.parameters()],
-                     detector.score(probe), detector.steps))
-    (over_calls, over_heads, over_agent, over_scores, steps), (own_calls, *own) = runs
+                     detector.score(probe), detector.steps, monitor.arrays()))
+    (over_calls, over_heads, over_agent, over_scores, steps, over_arrays), (own_calls, *own) = runs
     if params.get("n_step", 1) == 1:
         assert over_calls == [torch.Size([32])] * 3      # the three writes only
     assert len(own_calls) > len(over_calls)
-    assert steps == 24
+    assert steps == own[3] == 24 // 3
     assert all(torch.equal(a, b) for a, b in zip(over_heads, own[0], strict=True))
     assert all(torch.equal(a, b) for a, b in zip(over_agent, own[1], strict=True))
     assert torch.equal(over_scores, own[2])
-
-
-def test_model_consistency_deferred_leaves_what_scoring_at_once_leaves() -> None:
-    """``model_consistency`` is deferrable: scoring the sampled batches at the flush, those up
-    to each training step in one forward, leaves the same records and models, bit for bit,
-    as scoring and training on each batch at once."""
-    results = []
-    for deferred in (True, False):
-        agent, monitor = _monitored_dqn(["model_consistency"], train_every=3,
-                                        deferrable=deferred)
-        detector = monitor.detectors["model_consistency"]
-        assert monitor._deferred == (("model_consistency",) if deferred else ())
-        torch.manual_seed(3)
-        for seed in range(4):
-            agent.write(_written(seed, rows=24).unsqueeze(0))
-            for _ in range(7):          # 7 batches per chunk: groups of 3 cross the flushes
-                agent.update()
-            monitor.flush()
-        params = [p.detach().clone() for p in detector.models.parameters()]
-        results.append((monitor.arrays(), params, detector.steps))
-    (later, later_params, later_steps), (at_once, at_once_params, at_once_steps) = results
-    assert later_steps == at_once_steps == 28 // 3
-    assert all(torch.equal(a, b) for a, b in zip(later_params, at_once_params, strict=True))
-    for key, value in at_once["detectors"]["model_consistency"].items():
-        other = later["detectors"]["model_consistency"][key]
+    for key, value in own[4]["detectors"]["ensemble"].items():
+        other = over_arrays["detectors"]["ensemble"][key]
         assert torch.equal(value.nan_to_num(-1.0), other.nan_to_num(-1.0)), key
-    assert len(at_once["detectors"]["model_consistency"]["event_serial"]) > 50
+    assert len(own[4]["detectors"]["ensemble"]["event_serial"]) > 20
+
+
+def test_a_deferred_ensemble_refuses_batches_without_the_loss_s_values() -> None:
+    agent, monitor = _monitored_dqn(["ensemble"])
+    assert monitor._deferred == ("ensemble",)
+    agent.loss.expose_values = False        # the loss no longer hands them over
+    agent.write(_written(0, rows=24).unsqueeze(0))
+    agent.update()
+    with pytest.raises(RuntimeError, match="deferred ensemble reads the loss's y"):
+        monitor.flush()
