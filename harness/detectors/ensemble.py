@@ -294,20 +294,11 @@ class EnsembleDetector(Detector):
 
     def score_deferred(self, samples: list[tuple[TensorDictBase, torch.Tensor]]
                        ) -> list[torch.Tensor]:
-        """What ``score`` and ``observe_sample`` give batch by batch, for a deferrable ensemble:
-        each batch carries the loss's y and φ(s), and the heads are all it reads besides."""
-        scoring = "sample" in self.scores_at
-        scores: list[torch.Tensor] = []
+        """``Detector.score_deferred``, for a deferrable ensemble: every batch must carry the
+        loss's y and φ(s), since after the updates the networks no longer give them."""
         for batch, _ in samples:
-            features, target = batch.get(FEATURES_KEY, None), batch.get(TARGET_KEY, None)
-            if features is None or target is None:
+            if TARGET_KEY not in batch.keys() or FEATURES_KEY not in batch.keys():
                 raise RuntimeError(
                     "a deferred ensemble reads the loss's y and φ(s) of each sampled batch "
                     f"({TARGET_KEY!r}, {FEATURES_KEY!r}); this batch has neither")
-            rows = (features, target, action_indices(batch), batch.get("index").reshape(-1))
-            if scoring:
-                scores.append(self._scores_of(*rows))
-            self._sampled += 1
-            if self._sampled % self.config.train_every == 0:
-                self.train_on(*rows)
-        return scores
+        return super().score_deferred(samples)
