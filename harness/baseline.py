@@ -43,6 +43,10 @@ BASELINE_FORMAT = 1
 CI_ALPHA = 0.05
 CI_REPS = 2000
 CI_SEED = 0
+BOUND_RTOL = 1e-9
+"""Relative slack of an ``[[expect]]`` bound (absolute near 0): a statistic that misses
+``min`` or ``max`` by floating-point rounding only meets it. The IQM of success rates 27/50,
+46/50 and 47/50 is 120/150 = 0.8, computed as 0.7999999999999999."""
 
 
 class BaselineError(ValueError):
@@ -168,6 +172,17 @@ class ExpectationResult:
         return "\n".join(lines)
 
 
+def within_bounds(value: float, low: float | None, high: float | None) -> bool:
+    """Whether ``value`` is finite and lies in [``low``, ``high``] (None: unbounded), up to
+    :data:`BOUND_RTOL`."""
+    def meets(bound: float, side: float) -> bool:
+        return side * (value - bound) >= 0 or math.isclose(
+            value, bound, rel_tol=BOUND_RTOL, abs_tol=BOUND_RTOL)
+
+    return math.isfinite(value) and (low is None or meets(low, 1.0)) and (
+        high is None or meets(high, -1.0))
+
+
 def check_expectation(expect: ExpectEntry, runs: RunSet) -> ExpectationResult:
     """Evaluate ``expect`` on ``runs``: the statistic over the ok matching runs and its CI.
 
@@ -184,8 +199,7 @@ def check_expectation(expect: ExpectEntry, runs: RunSet) -> ExpectationResult:
     ci = stratified_bootstrap_ci(matrix, stat=expect.stat, reps=CI_REPS, alpha=CI_ALPHA,
                                  seed=CI_SEED) if cells else (math.nan, math.nan)
     not_ok = tuple(runs.not_ok(expect.where))
-    within = math.isfinite(value) and (expect.min is None or value >= expect.min) and (
-        expect.max is None or value <= expect.max)
+    within = within_bounds(value, expect.min, expect.max)
     return ExpectationResult(expect=expect, passed=within and not not_ok, value=value, ci=ci,
                              runs=tuple(values), not_ok=not_ok)
 
