@@ -175,12 +175,11 @@ class ExpectationResult:
 def within_bounds(value: float, low: float | None, high: float | None) -> bool:
     """Whether ``value`` is finite and lies in [``low``, ``high``] (None: unbounded), up to
     :data:`BOUND_RTOL`."""
-    def meets(bound: float, side: float) -> bool:
-        return side * (value - bound) >= 0 or math.isclose(
-            value, bound, rel_tol=BOUND_RTOL, abs_tol=BOUND_RTOL)
+    def at(bound: float) -> bool:
+        return math.isclose(value, bound, rel_tol=BOUND_RTOL, abs_tol=BOUND_RTOL)
 
-    return math.isfinite(value) and (low is None or meets(low, 1.0)) and (
-        high is None or meets(high, -1.0))
+    return math.isfinite(value) and (low is None or value >= low or at(low)) and (
+        high is None or value <= high or at(high))
 
 
 def check_expectation(expect: ExpectEntry, runs: RunSet) -> ExpectationResult:

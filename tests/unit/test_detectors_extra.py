@@ -392,10 +392,10 @@ def test_double_dqn_s_loss_hands_over_nothing() -> None:
 @pytest.mark.parametrize("params", [{}, {"n_step": 3}], ids=["dqn", "n_step"])
 def test_ensemble_on_the_loss_s_values_learns_and_scores_as_on_its_own(
         params: dict, monkeypatch: pytest.MonkeyPatch) -> None:
-    """The same training with the handed-over y and φ(s) (the sampled batches scored at the
-    flush, those up to each training step in one forward) and with the detector computing
-    them for each batch at once: bit-identical heads, agent, records and scores, and the
-    handed-over run never recomputes the target of a sampled batch."""
+    """The same training with the handed-over y and φ(s) (the sampled batches scored and
+    trained on at the flush, in sampling order) and with the detector computing them for each
+    batch at once: bit-identical heads, agent, records and scores, and the handed-over run
+    never recomputes the target of a sampled batch."""
     import harness.detectors.ensemble as ensemble_module
 
     calls = []
