@@ -24,7 +24,9 @@ process.
     work), which the ratios include. With ``--own-values`` each detector that reads the DQN
     loss's y and φ(s) (``ensemble``) also trains, in the same repeats, computing its own: the
     row "(own y, φ)". With ``--at-once`` each deferrable detector also scores every sampled
-    batch at once instead of at the flush: the row "(at once)".
+    batch at once instead of at the flush: the row "(at once)". ``--variant LABEL ID PARAMS``
+    adds a detector with parameters (a TOML inline table's body, as a suite's ``params``:
+    ``'members = 1, hidden = [16]'``) as one more row of (a) and (b), beside the defaults.
 
 Usage (from the repository root)::
 
@@ -32,6 +34,8 @@ Usage (from the repository root)::
     .venv/bin/python bench/detector_cost.py --detectors td_residual td_history --repeats 5
     .venv/bin/python bench/detector_cost.py --detectors ensemble --skip-scan --own-values
     .venv/bin/python bench/detector_cost.py --detectors ensemble --skip-scan --at-once
+    .venv/bin/python bench/detector_cost.py --detectors model_consistency --skip-scan \
+        --variant mc_small model_consistency 'members = 1, hidden = [16], train_every = 16'
 """
 
 from __future__ import annotations
@@ -39,18 +43,21 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import torch
+from pydantic import ValidationError
 
 from harness.agents.dqn import _Chunk
 from harness.detectors.base import SCAN_CHUNK
 from harness.detectors.online import TransitionMonitor
-from harness.registry import DETECTORS, load_builtin_components
+from harness.registry import DETECTORS, config_error_from_validation, load_builtin_components
 from harness.runner.detection import build_detector
 from harness.runner.executors import quiet_torchrl
 from harness.envs import build_split
+from harness.errors import ConfigError
 from harness.runner.run import _build_agent, _seed_everything, _training_envs, set_numerics
 from harness.suite import ComponentSpec, RunSpec, expand, load_suite
 
@@ -69,7 +76,7 @@ def quickstart_spec(frames: int, buffer: int | None = None) -> RunSpec:
     return RunSpec.model_validate(fields)
 
 
-def trained_agent(spec: RunSpec, monitor_detectors: list[str] = (),  # noqa: ANN201
+def trained_agent(spec: RunSpec, monitor_detectors: list[ComponentSpec] = (),  # noqa: ANN201
                   loss_values: bool = True, deferred: bool = True):
     """Build and train ``spec``'s agent; returns (agent, split, training seconds). Without
     ``loss_values`` the loss hands no y and φ(s) to the detectors (``reads_loss_values``):
@@ -80,7 +87,7 @@ def trained_agent(spec: RunSpec, monitor_detectors: list[str] = (),  # noqa: ANN
                         spec.env.test_levels, seed=spec.env.level_seed, **spec.env.params)
     agent, _ = _build_agent(spec, split)
     if monitor_detectors:
-        detectors = {name: build_detector(component(name), agent) for name in monitor_detectors}
+        detectors = {c.label: build_detector(c, agent) for c in monitor_detectors}
         for detector in detectors.values():
             # computing its own y and φ(s), a detector reads the networks of the moment
             detector.deferrable = detector.deferrable and deferred and (
@@ -96,10 +103,22 @@ def trained_agent(spec: RunSpec, monitor_detectors: list[str] = (),  # noqa: ANN
     return agent, split, stats.train_s
 
 
-def component(name: str) -> ComponentSpec:
+def component(name: str, label: str | None = None, params: str = "") -> ComponentSpec:
+    """Detector ``name`` with ``params``, the body of a TOML inline table (as a suite's
+    ``params``); a ConfigError names the variant, the key, what was given and what is allowed."""
+    where = f"--variant {label} {name}" if label is not None else f"--detectors {name}"
     entry = DETECTORS.get(name)
-    return ComponentSpec(id=name, label=name,
-                         params=entry.config.model_validate({}).model_dump())
+    try:
+        given = tomllib.loads(f"params = {{ {params} }}")["params"]
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("params", params, "the body of a TOML inline table, e.g. "
+                          "'members = 1, hidden = [16]'", file=where,
+                          given_repr=f"{params!r} ({exc})") from None
+    try:
+        config = entry.config.model_validate(given)
+    except ValidationError as exc:
+        raise config_error_from_validation(exc, entry.config).in_file(where) from None
+    return ComponentSpec(id=name, label=label or name, params=config.model_dump())
 
 
 def fill_storage(agent, split, size: int) -> None:  # noqa: ANN001
@@ -140,15 +159,15 @@ def reference_pass(agent) -> float:  # noqa: ANN001
     return elapsed
 
 
-def scan_seconds(agent, name: str) -> float:  # noqa: ANN001
-    detector = build_detector(component(name), agent)
+def scan_seconds(agent, detector_spec: ComponentSpec) -> float:  # noqa: ANN001
+    detector = build_detector(detector_spec, agent)
     start = time.perf_counter()
     detector.fit(agent.buffer.storage, len(agent.buffer))
     detector.scan(agent.buffer.storage, len(agent.buffer))
     return time.perf_counter() - start
 
 
-def scan_table(names: list[str], args: argparse.Namespace) -> None:
+def scan_table(detectors: list[ComponentSpec], args: argparse.Namespace) -> None:
     """(a): each detector's full-storage scan against the reference pass."""
     agent, split, _ = trained_agent(quickstart_spec(args.train_frames, args.buffer))
     fill_storage(agent, split, args.buffer)
@@ -156,9 +175,9 @@ def scan_table(names: list[str], args: argparse.Namespace) -> None:
     ref = statistics.median(reference)
     print(f"\n(a) scan of {len(agent.buffer):,} transitions (median of {args.repeats})")
     print(f"{'reference: online + target forward':<40} {ref:8.3f} s   1.00x")
-    for name in names:
-        seconds = statistics.median(scan_seconds(agent, name) for _ in range(args.repeats))
-        print(f"{name:<40} {seconds:8.3f} s   {seconds / ref:5.2f}x")
+    for detector in detectors:
+        seconds = statistics.median(scan_seconds(agent, detector) for _ in range(args.repeats))
+        print(f"{detector.label:<40} {seconds:8.3f} s   {seconds / ref:5.2f}x")
 
 
 def main() -> None:
@@ -177,15 +196,35 @@ def main() -> None:
     parser.add_argument("--at-once", action="store_true",
                         help="also train each deferrable detector scoring every sampled batch "
                              "at once, in the same repeats")
+    parser.add_argument("--variant", nargs=3, action="append", default=[],
+                        metavar=("LABEL", "ID", "PARAMS"),
+                        help="one more detector row: detector ID with PARAMS, the body of a "
+                             "TOML inline table ('members = 1, hidden = [16]'); repeatable")
     args = parser.parse_args()
     quiet_torchrl()
     load_builtin_components()
-    names = args.detectors or [entry.name for entry in DETECTORS]
+    names = args.detectors or ([] if args.variant else [entry.name for entry in DETECTORS])
+    try:
+        for name in [*names, *(detector_id for _, detector_id, _ in args.variant)]:
+            if name not in DETECTORS:
+                raise ConfigError("detector id", name, DETECTORS.names(),
+                                  file="--variant" if name not in names else "--detectors")
+        detectors = [component(name) for name in names]
+        detectors += [component(detector_id, label, params)
+                      for label, detector_id, params in args.variant]
+    except ConfigError as exc:
+        parser.error(str(exc))
+    labels = [d.label for d in detectors]
+    if len(set(labels)) != len(labels):
+        parser.error(f"--variant: labels must differ from each other and from --detectors; "
+                     f"given {labels}")
     set_numerics()   # as every run computes: one thread, subnormals flushed
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, detectors {names}")
+    shown = names + [f"{label} = {detector_id} {{ {params} }}"
+                     for label, detector_id, params in args.variant]
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, detectors {shown}")
 
     if not args.skip_scan:
-        scan_table(names, args)
+        scan_table(detectors, args)
 
     if args.skip_online:
         return
@@ -196,22 +235,23 @@ def main() -> None:
     shares: dict[str, list[float]] = {}            # the monitor's calls, all in
     detector_shares: dict[str, list[float]] = {}   # of which the detector's own work
     # (row label, detector, whether the loss hands over y and φ(s), whether deferred)
-    variants = [(name, name, True, True) for name in names]
+    variants = [(d.label, d, True, True) for d in detectors]
     if args.own_values:
-        variants += [(f"{name} (own y, φ)", name, False, True) for name in names
-                     if DETECTORS.get(name).cls.reads_loss_values]
+        variants += [(f"{d.label} (own y, φ)", d, False, True) for d in detectors
+                     if DETECTORS.get(d.id).cls.reads_loss_values]
     if args.at_once:
         # ensemble defers where the loss hands it y and φ(s) (the quickstart's DQN does)
-        variants += [(f"{name} (at once)", name, True, False) for name in names
-                     if DETECTORS.get(name).cls.deferrable
-                     or DETECTORS.get(name).cls.reads_loss_values]
+        variants += [(f"{d.label} (at once)", d, True, False) for d in detectors
+                     if DETECTORS.get(d.id).cls.deferrable
+                     or DETECTORS.get(d.id).cls.reads_loss_values]
     for _ in range(args.repeats):
         runs["none"].append(trained_agent(spec)[2])
-        for label, name, loss_values, deferred in variants:
-            agent, _, seconds = trained_agent(spec, [name], loss_values, deferred)
+        for label, detector, loss_values, deferred in variants:
+            agent, _, seconds = trained_agent(spec, [detector], loss_values, deferred)
             runs.setdefault(label, []).append(seconds)
             shares.setdefault(label, []).append(agent.monitor.total_seconds / seconds)
-            detector_shares.setdefault(label, []).append(agent.monitor.seconds(name) / seconds)
+            detector_shares.setdefault(label, []).append(
+                agent.monitor.seconds(detector.label) / seconds)
     names = [label for label, *_ in variants]
     base = statistics.median(runs["none"])
     print(f"{'no detectors':<40} {base:8.2f} s   1.00x")
