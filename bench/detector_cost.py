@@ -26,7 +26,8 @@ process.
     row "(own y, φ)". With ``--at-once`` each deferrable detector also scores every sampled
     batch at once instead of at the flush: the row "(at once)". ``--variant LABEL ID PARAMS``
     adds a detector with parameters (a TOML inline table's body, as a suite's ``params``:
-    ``'members = 1, hidden = [16]'``) as one more row of (a) and (b), beside the defaults.
+    ``'members = 1, hidden = [16]'``) as one more row of (a) and (b), after the
+    ``--detectors`` rows (none without ``--detectors``: then only the variants run).
 
 Usage (from the repository root)::
 
@@ -199,7 +200,8 @@ def main() -> None:
     parser.add_argument("--variant", nargs=3, action="append", default=[],
                         metavar=("LABEL", "ID", "PARAMS"),
                         help="one more detector row: detector ID with PARAMS, the body of a "
-                             "TOML inline table ('members = 1, hidden = [16]'); repeatable")
+                             "TOML inline table ('members = 1, hidden = [16]'); repeatable; "
+                             "without --detectors only the variants run")
     args = parser.parse_args()
     quiet_torchrl()
     load_builtin_components()
