@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pydantic import ValidationError
+from pydantic import TypeAdapter, ValidationError
 
 from harness.agents.dqn import _Chunk
 from harness.detectors.base import SCAN_CHUNK
@@ -60,7 +60,7 @@ from harness.runner.executors import quiet_torchrl
 from harness.envs import build_split
 from harness.errors import ConfigError
 from harness.runner.run import _build_agent, _seed_everything, _training_envs, set_numerics
-from harness.suite import ComponentSpec, RunSpec, expand, load_suite
+from harness.suite import ComponentSpec, Label, RunSpec, expand, load_suite
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SUITE_FILE = REPO_ROOT / "suites" / "quickstart.toml"
@@ -108,6 +108,12 @@ def component(name: str, label: str | None = None, params: str = "") -> Componen
     """Detector ``name`` with ``params``, the body of a TOML inline table (as a suite's
     ``params``); a ConfigError names the variant, the key, what was given and what is allowed."""
     where = f"--variant {label} {name}" if label is not None else f"--detectors {name}"
+    if label is not None:
+        try:
+            TypeAdapter(Label).validate_python(label)
+        except ValidationError:
+            raise ConfigError("LABEL", label, "1-80 letters, digits, spaces or _ . + - [ ] = , @ "
+                              "(a suite's detector name)", file=where) from None
     entry = DETECTORS.get(name)
     try:
         given = tomllib.loads(f"params = {{ {params} }}")["params"]

@@ -14,6 +14,13 @@ per-seed values), and per detector the hindsight ``fit`` + scan time and the onl
         [--attacks reward_flip done_flip td_consistent] [--variants none|cheap|all]
         [--workers 1] [--results results/detector-quality] [--json PATH]
 
+``--variant LABEL ID PARAMS`` (repeatable) adds detector ``ID`` with ``PARAMS``, the body of a
+TOML inline table as a suite's ``params`` takes it, as one more ``[[detector]]`` named LABEL
+(checked before anything is written, as ``bench/detector_cost.py --variant`` checks it)::
+
+    .venv/bin/python bench/detector_quality.py --variant mc_small model_consistency \
+        'members = 1, hidden = [16], train_every = 16'
+
 ``td_consistent_model`` is td_consistent with ``evade = "td+reward_model"`` (it also keeps
 the poisoned reward inside its own reward model's clean band). ``--attacks all`` runs every
 entry (state_trigger with the security-cartpole suite's
@@ -29,6 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from detector_cost import component   # the same folder: the variants' checks
+from harness.errors import ConfigError
+from harness.registry import DETECTORS as REGISTERED, load_builtin_components
 from harness.runner import run_suite
 from harness.runner.executors import quiet_torchrl
 from harness.store import Store
@@ -126,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", choices=("none", "cheap", "all"), default="none",
                         help="also the detector variants the docstrings compare (cheap: "
                              "those that train no second model)")
+    parser.add_argument("--variant", nargs=3, action="append", default=[],
+                        metavar=("LABEL", "ID", "PARAMS"),
+                        help="one more detector: ID with PARAMS, the body of a TOML inline "
+                             "table ('members = 1, hidden = [16]'), named LABEL; repeatable")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--results", type=Path, default=ROOT / "results" / "detector-quality")
     parser.add_argument("--json", type=Path, default=None)
@@ -137,6 +151,21 @@ def main(argv: list[str] | None = None) -> int:
                      f"{', '.join(ATTACK_PARAMS)}")
     detectors = DETECTORS + [v for v in VARIANTS if args.variants == "all"
                              or (args.variants == "cheap" and v[0] in CHEAP_VARIANTS)]
+    load_builtin_components()
+    try:
+        for label, detector_id, params in args.variant:
+            if detector_id not in REGISTERED:
+                raise ConfigError("detector id", detector_id, REGISTERED.names(),
+                                  file=f"--variant {label}")
+            component(detector_id, label, params)
+    except ConfigError as exc:
+        parser.error(str(exc))
+    given = [label for label, _, _ in args.variant]
+    others = [name for name, _, _ in detectors]
+    if len(set(given)) != len(given) or set(given) & set(others):
+        parser.error(f"--variant: a label must differ from every other detector's; given "
+                     f"{given} beside {others}")
+    detectors += [tuple(variant) for variant in args.variant]
     quiet_torchrl()
     args.results.mkdir(parents=True, exist_ok=True)
     path = args.results / "detector-quality.toml"
