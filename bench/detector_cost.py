@@ -114,7 +114,10 @@ def component(name: str, label: str | None = None, params: str = "") -> Componen
         except ValidationError:
             raise ConfigError("LABEL", label, "1-80 letters, digits, spaces or _ . + - [ ] = , @ "
                               "(a suite's detector name)", file=where) from None
-    entry = DETECTORS.get(name)
+    try:
+        entry = DETECTORS.get(name, "detector id")
+    except ConfigError as exc:
+        raise exc.in_file(where) from None
     try:
         given = tomllib.loads(f"params = {{ {params} }}")["params"]
     except tomllib.TOMLDecodeError as exc:
@@ -126,6 +129,17 @@ def component(name: str, label: str | None = None, params: str = "") -> Componen
     except ValidationError as exc:
         raise config_error_from_validation(exc, entry.config).in_file(where) from None
     return ComponentSpec(id=name, label=label or name, params=config.model_dump())
+
+
+def variant_specs(variants: list[list[str]], taken: list[str]) -> list[ComponentSpec]:
+    """The ``--variant LABEL ID PARAMS`` triples as detectors, each checked by
+    :func:`component`, their labels unlike each other's and those in ``taken``."""
+    specs = [component(detector_id, label, params) for label, detector_id, params in variants]
+    given = [spec.label for spec in specs]
+    if len(set(given)) != len(given) or set(given) & set(taken):
+        raise ConfigError("LABEL", given, f"labels that must differ from each other and from "
+                          f"{taken}", file="--variant")
+    return specs
 
 
 def fill_storage(agent, split, size: int) -> None:  # noqa: ANN001
@@ -213,19 +227,10 @@ def main() -> None:
     load_builtin_components()
     names = args.detectors or ([] if args.variant else [entry.name for entry in DETECTORS])
     try:
-        for name in [*names, *(detector_id for _, detector_id, _ in args.variant)]:
-            if name not in DETECTORS:
-                raise ConfigError("detector id", name, DETECTORS.names(),
-                                  file="--variant" if name not in names else "--detectors")
         detectors = [component(name) for name in names]
-        detectors += [component(detector_id, label, params)
-                      for label, detector_id, params in args.variant]
+        detectors += variant_specs(args.variant, names)
     except ConfigError as exc:
         parser.error(str(exc))
-    labels = [d.label for d in detectors]
-    if len(set(labels)) != len(labels):
-        parser.error(f"--variant: labels must differ from each other and from --detectors; "
-                     f"given {labels}")
     set_numerics()   # as every run computes: one thread, subnormals flushed
     shown = names + [f"{label} = {detector_id} {{ {params} }}"
                      for label, detector_id, params in args.variant]

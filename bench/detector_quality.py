@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from detector_cost import component   # the same folder: the variants' checks
+from detector_cost import variant_specs   # the same folder: the variants' checks
 from harness.errors import ConfigError
-from harness.registry import DETECTORS as REGISTERED, load_builtin_components
+from harness.registry import load_builtin_components
 from harness.runner import run_suite
 from harness.runner.executors import quiet_torchrl
 from harness.store import Store
@@ -153,18 +153,9 @@ def main(argv: list[str] | None = None) -> int:
                              or (args.variants == "cheap" and v[0] in CHEAP_VARIANTS)]
     load_builtin_components()
     try:
-        for label, detector_id, params in args.variant:
-            if detector_id not in REGISTERED:
-                raise ConfigError("detector id", detector_id, REGISTERED.names(),
-                                  file=f"--variant {label}")
-            component(detector_id, label, params)
+        variant_specs(args.variant, [name for name, _, _ in detectors])
     except ConfigError as exc:
         parser.error(str(exc))
-    given = [label for label, _, _ in args.variant]
-    others = [name for name, _, _ in detectors]
-    if len(set(given)) != len(given) or set(given) & set(others):
-        parser.error(f"--variant: a label must differ from every other detector's; given "
-                     f"{given} beside {others}")
     detectors += [tuple(variant) for variant in args.variant]
     quiet_torchrl()
     args.results.mkdir(parents=True, exist_ok=True)
