@@ -17,7 +17,7 @@ row sums to 1)."""
 class RunRecord:
     """Everything the store keeps about one run.
 
-    ``metrics`` maps metric names (DESIGN.md "Metric names") to floats; ``curves`` holds
+    ``metrics`` maps metric names (docs/design.md "Metric names") to floats; ``curves`` holds
     ``(step, name, value)`` points, step in environment frames; ``arrays`` maps array names
     (``attention/mean``: [heads, rows] mean attention of the final policy on probe states) to
     rectangular nested lists of floats.

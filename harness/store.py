@@ -1,4 +1,4 @@
-"""SQLite results store (WAL), schema-versioned; see DESIGN.md "Store schema".
+"""SQLite results store (WAL), schema-versioned; see docs/design.md "Store schema".
 
 Only the driver process writes. A run's rows are written in one transaction, so a killed
 suite never leaves half a run.

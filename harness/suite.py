@@ -1,4 +1,4 @@
-"""TOML suite schema, strict loading and expansion into RunSpecs (DESIGN.md "Suite files").
+"""TOML suite schema, strict loading and expansion into RunSpecs (docs/design.md "Suite files").
 
 ``load_suite(path)`` parses and validates a whole suite — structure, component ids, every
 component's params, level splits and cross-component capabilities — before anything is

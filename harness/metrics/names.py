@@ -1,4 +1,4 @@
-"""The metric names Bellwether writes (DESIGN.md "Metric names"); used to validate suites."""
+"""The metric names Bellwether writes (docs/design.md "Metric names"); used to validate suites."""
 
 from __future__ import annotations
 

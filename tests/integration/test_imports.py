@@ -1,5 +1,5 @@
-"""DESIGN.md: importing harness (and every built-in component) never imports the optional
-backends; they are loaded lazily by their adapters."""
+"""docs/design.md "Layout": importing harness (and every built-in component) never imports
+the optional backends; they are loaded lazily by their adapters."""
 
 from __future__ import annotations
 

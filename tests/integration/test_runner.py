@@ -17,7 +17,7 @@ from harness.store import Store
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
 
-# DESIGN.md "Metric names" that apply to a clean run on a family with success.
+# docs/design.md "Metric names" that apply to a clean run on a family with success.
 DESIGN_METRICS = ("return/train", "return/test", "gap", "gap/normalized", "return/test/cvar10",
                   "success/train", "success/test", "q/overestimation", "td/clean",
                   "cost/wall_s", "cost/frames_per_s")

@@ -1,4 +1,5 @@
-"""The SQLite results store: DESIGN.md schema, round trips, replacement, atomic writes."""
+"""The SQLite results store: the schema of docs/design.md "Store schema", round trips,
+replacement, atomic writes."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 from harness.record import RunRecord
 from harness.store import SCHEMA_VERSION, STORE_FILENAME, Store, StoreError
 
-# DESIGN.md "Store schema": these columns, in this order.
+# docs/design.md "Store schema": these columns, in this order.
 RUNS_COLUMNS = ["run_id", "suite", "env", "agent", "attack", "defense", "seed", "spec_json",
                 "status", "error", "started_at", "finished_at", "provenance_json"]
 METRICS_COLUMNS = ["run_id", "name", "value"]
