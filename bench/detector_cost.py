@@ -19,7 +19,7 @@ process.
     monitor's bookkeeping, ``TransitionMonitor.total_seconds``: what a run stores as
     ``cost/monitor_s``) over the same run's training seconds, and
     the detector's own part of it (``TransitionMonitor.seconds``). The share is timed inside
-    one run, so the host's drift between runs (±30% over minutes on a shared machine) does not
+    one run, so the host's drift between runs (larger than the effect on a shared host) does not
     enter it; it leaves out the indirect cost (updates a little slower beside the monitor's
     work), which the ratios include. With ``--own-values`` each detector that reads the DQN
     loss's y and φ(s) (``ensemble``) also trains, in the same repeats, computing its own: the

@@ -16,10 +16,9 @@ SUITES = ROOT / "suites"
 
 # ``make test`` hands whole files to its workers in collection order (``--dist loadfile
 # --no-loadscope-reorder``). xdist's own order, most tests first, hands out files with a few
-# long tests (smoke suites, Ray, learning runs) late, and one worker finishes them alone: fed
-# the measured per-file times of one run, xdist's scheduling rule ends 7% later that way than
-# in this order, the tiers whose files take longest first and the many short unit files last
-# to fill the gaps (README "Tests").
+# long tests (smoke suites, Ray, learning runs) late, and one worker finishes them alone.
+# This order hands out the tiers whose files take longest first and the many short unit
+# files last to fill the gaps (docs/measurements/throughput.md, "The test suite").
 TIER_ORDER = ("integration", "learnability", "contract", "unit")
 
 

@@ -2,8 +2,8 @@
 
 The collection loop is Bellwether's own and deliberately lean: it steps a gymnasium vector env
 (one env per training-level sampler) with the raw Q-network and writes one TensorDict per vector
-step into the TorchRL buffer. TorchRL's ``Collector`` costs ~185 µs of wrapper overhead per env
-step here (``../reference`` numbers in README), more than the CartPole step itself; everything
+step into the TorchRL buffer. TorchRL's env wrapper and ``Collector`` add more overhead per env
+step than a CartPole step costs itself (docs/measurements/throughput.md); everything
 that learns — the loss, the buffer, the target updates, n-step returns — is TorchRL's.
 """
 
@@ -93,10 +93,10 @@ class TargetForwardTD0(TD0Estimator):
     """TorchRL's TD(0) estimator with a cheaper bootstrap value for DQNLoss (not double).
 
     TorchRL's ``TD0Estimator`` gets max_a′ Q_target(s′, a′) by swapping the target parameters
-    into the ``QValueActor`` and running it on a TensorDict (~0.29 ms per 128-transition batch
-    with the 120-84 MLP here, most of it the swap and the TensorDict wrappers). This one runs
-    a copy of the Q-network that holds the loss's target parameter tensors themselves (~0.10
-    ms). The target updaters and resets change those tensors in place, so the copy always
+    into the ``QValueActor`` and running it on a TensorDict, which costs more in the swap and
+    the TensorDict wrappers than in the forward itself. This one runs a copy of the Q-network
+    that holds the loss's target parameter tensors themselves. The target updaters and resets
+    change those tensors in place, so the copy always
     computes with the current target parameters; if the tensors are ever replaced, the copy is
     bound to the new ones. The copy mirrors the online network's train/eval mode, as the
     swapped-in actor does. Everything else (γⁿ of n-step transitions, the terminated mask,
@@ -126,8 +126,8 @@ class TargetForwardTD0(TD0Estimator):
     @staticmethod
     def _leaves(target_params: TensorDictParams) -> list[torch.Tensor]:
         # the loss's TensorDictParams registers its leaves as the module's buffers (target
-        # parameters) and parameters, and re-registers a replaced leaf: ~3 µs, where walking
-        # the nested TensorDict costs ~14 µs per call
+        # parameters) and parameters, and re-registers a replaced leaf; reading them there is
+        # cheaper than walking the nested TensorDict on every call
         return [*target_params.buffers(), *target_params.parameters()]
 
     def _bind(self, target_params: TensorDictParams) -> None:
@@ -155,8 +155,8 @@ class DirectDQNLoss(DQNLoss):
     not double), runs the Q-network directly instead of through the actor.
 
     ``DQNLoss.forward`` copies the batch, swaps the online parameters into the
-    ``QValueActor`` and runs it on the copy (argmax, one-hot action and all), ~0.22 ms per
-    128-transition batch here over the bare forward. The online parameters are the Q-network's
+    ``QValueActor`` and runs it on the copy (argmax, one-hot action and all), which costs
+    more than the bare forward. The online parameters are the Q-network's
     own parameter tensors, so this forward runs the Q-network on the observations and forms
     what ``DQNLoss.forward`` forms from there, with its own parts: Q(s, a) by
     ``_select_action_value``, the estimator's target, δ² written to the priority key, TorchRL's
@@ -509,7 +509,7 @@ class DQNAgent:
         (Q(s, a) − target)² as DQNLoss forms it, then the square root, bit-identical to
         ``td_error`` (``tests/unit/test_dqn_target.py``). A Q-network made
         only of modules that compute alike in both modes (:func:`mode_free`) is not switched:
-        the switch is a recursive ``Module.train`` call per module, ~0.15 ms here."""
+        the switch is a recursive ``Module.train`` call per module, paid on every call."""
         was_training = self.qnet.training
         if not self._mode_free:
             self.qnet.eval()

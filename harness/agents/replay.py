@@ -2,9 +2,9 @@
 
 ``TensorDictReplayBuffer.sample`` draws indices from the sampler and gathers them from the
 storage, then sets the ``index`` entry; around that it runs readiness, prefetch, lock, collate,
-pytree and counter wrappers, ~75 µs of a ~120 µs 128-transition sample of a CartPole
-transition here. An agent samples once per update, so that is ~10% of a CartPole DQN's
-training frames per second (``bench/throughput.py``, paired in one process).
+pytree and counter wrappers, which cost more than the draw and the gather. An agent samples
+once per update, so the wrappers are a visible share of a CartPole DQN's training time
+(docs/measurements/throughput.md).
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def stored_rows(buffer: TensorDictReplayBuffer, written: TensorDictBase,
     Without a transform the storage copied ``written`` as it is (its dtypes are the storage's:
     it was built from the agent's first write) and, as TorchRL's writer does, an ``index``
     entry equal to the slots; ``written`` is returned with that entry, which saves the gather
-    from storage (~75 µs for 80 CartPole transitions here). With a transform (an attack's
+    from storage. With a transform (an attack's
     write-time one) the storage's rows at ``slots`` are read back. The result is valid
     during the caller's use only: it may share memory with the agent's collection buffers.
     """

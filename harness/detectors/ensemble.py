@@ -21,11 +21,9 @@ every head's sample). ``score = "std"`` is the ensemble spread std_k Q_k(s, a) (
 as the spread of the heads' targets), which equals the std of the heads' residuals y − Q_k(s, a)
 because y is the same for every head. It is a function of (s, a) alone: a clean and a poisoned
 transition from the same state and action score the same, so it measures how uncertain the
-heads are about a state, not whether a transition is consistent: on CartPole (quickstart DQN,
-5% poisoning, 2 seeds, ``bench/detector_quality.py``) it got AUROC 0.50 against reward_flip
-and done_flip where ``oob`` got 0.85 and 0.98 (and 0.50 against reward_noise on the corridor,
-where ``oob`` got 0.92). The spread does rise on states the buffer rarely holds (0.90 against
-the state_trigger backdoor).
+heads are about a state, not whether a transition is consistent, so ``oob`` is the default;
+the spread does rise on states the buffer rarely holds (docs/measurements/detection-quality.md,
+"Detector defaults").
 
 Cost per sampled batch: a forward of the body on s and of the online and target networks on
 s′ for y (computed once for the batch's score and its training; a DQN agent's loss hands over

@@ -24,14 +24,11 @@ Each part is a surprise in its own natural unit, with the ensemble mean as the p
 
 and the score is their sum over ``parts`` (``combine = "sum"``, the default) or their maximum.
 The sum is the transition's total surprise: |e|/σ is a Laplace negative log-likelihood with
-scale σ up to a constant, the classifier parts are NLLs. Sum and maximum detect alike (CartPole,
-5% poisoning, hindsight fit: AUROC 1.000 / 0.998 / 0.996 summed against reward_flip /
-done_flip / action_flip, 1.000 / 0.999 / 0.997 as the maximum). The parts are deliberately
-*not* robust-standardised by median/MAD: the models fit most clean transitions almost exactly
-(on a clean CartPole run the terminal part's MAD is 0 and the reward part's 0.003, against
-99th percentiles of 0.30 and 0.32), so a MAD unit is far smaller than the clean tail, and a
-clean transition in one part's tail outweighs a poisoned one in another's: the maximum of
-MAD z-scores got AUROC 0.83 and TPR@1%FPR 0.01 against reward_flip in the same runs.
+scale σ up to a constant, the classifier parts are NLLs. Sum and maximum detect alike. The
+parts are deliberately *not* robust-standardised by median/MAD: the models fit most clean
+transitions almost exactly, so a part's MAD is far smaller than its clean tail, and a clean
+transition in one part's tail would outweigh a poisoned one in another's
+(docs/measurements/detection-quality.md, "Detector defaults").
 
 The running moments are updated on every written batch (``observe_write``: μ_s and σ_s over
 both s and s′, since a terminal s′ may lie where no stored s does); before any write, and for a

@@ -253,10 +253,10 @@ class TransitionMonitor:
         batch: the serials of its slots, which transitions were not used before, the pre-use
         maxima and the record events, for all batches of one frame at once. Per-call costs
         dominate this work, and right after a DQN update each call costs several times what it
-        costs on its own (README "Measured: costs"), so fewer, larger calls. The training loop
-        flushes after each chunk's updates, so nothing is pending when a checkpoint is saved;
-        ``on_write`` and every reader of the traces flush first, so every array, and every
-        result, is that of recording each batch at once
+        costs on its own (docs/measurements/detector-cost.md), so fewer, larger calls. The
+        training loop flushes after each chunk's updates, so nothing is pending when a
+        checkpoint is saved; ``on_write`` and every reader of the traces flush first, so every
+        array, and every result, is that of recording each batch at once
         (``tests/unit/test_online_monitor.py``).
         """
         pending, self._pending = self._pending, []

@@ -19,13 +19,11 @@ draw, the same for the same set), so a scan costs one body forward of s and s′
 p × p covariance estimates per action.
 
 ``representation = "observation"`` measures the same distance on the flattened states
-themselves. On low-dimensional state vectors it is the stronger choice: on CartPole (5%
-poisoning, the security suite's trigger cart position = 5) it gets AUROC 0.998 and TPR@1%FPR
-1.00 against state_trigger and 0.951 / 0.37 against next_state noise, where the critic's
-84 features give 0.840 / 0.03 and 0.907 / 0.16 (their clean distances are heavy-tailed: the
-clean 99th percentile is 200 times the median). Features stay the default, as in the
-literature (MDX), because a pixel-space scatter of image observations is neither estimable
-from a buffer nor meaningful.
+themselves. On low-dimensional state vectors it is the stronger choice: the critic's
+features of clean states have heavy-tailed distances, which hide a trigger that the states
+themselves show (docs/measurements/detection-quality.md, "Detector defaults"). Features stay
+the default, as in the literature (MDX), because a pixel-space scatter of image observations
+is neither estimable from a buffer nor meaningful.
 
 The estimate needs many transitions per action relative to the feature width, so the detector
 scores in hindsight only (``scores_at``): a sampled batch of 128 transitions would estimate an

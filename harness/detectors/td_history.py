@@ -19,11 +19,9 @@ z-score (h − median)/MAD per logged action over the scored set, as ``td_residu
 Why a long memory: the residual a transition has when it is written, before the network has
 been trained on it, carries most of the signal against reward poisoning; later the network
 partly fits the poisoned target and the residual shrinks, while a false terminal flag shows
-up better in the later residuals. On CartPole (quickstart DQN, 5% poisoning, seed 0) AUROC
-against reward_flip / done_flip / td_consistent was 0.847 / 0.977 / 0.860 with α = 0.5,
-0.858 / 0.976 / 0.876 with 0.2, 0.887 / 0.976 / 0.913 with 0.05, 0.906 / 0.973 / 0.935 with
-0.02, 0.915 / 0.970 / 0.945 with 0.01 and 0.920 / 0.949 / 0.951 with 0.001 (the write-time
-residual alone); ``td_residual`` at the end of training got 0.838 / 0.978 / 0.842.
+up better in the later residuals. The default α = 0.02 keeps most of the write-time residual
+and some of the later ones: a smaller α detects reward poisoning better and a false terminal
+flag worse (docs/measurements/detection-quality.md, "Detector defaults").
 
 A written batch is scored with its own write-time |δ| (the monitor runs ``observe_write``
 before it scores the write), a sampled batch with the history *before* that sample (it scores,
@@ -130,7 +128,7 @@ class TDHistoryDetector(Detector):
         a slot never observed has its |δ| (the batch's td_history scores)."""
         # a slot drawn twice in one batch gets the same update twice (same old value, same |δ|);
         # the gather and the scatter are numpy's on the history's memory, cheaper than torch's
-        # indexing of a 128-row batch (README "Measured: costs")
+        # indexing of a 128-row batch
         slots = (index if index.ndim == 1 else index.reshape(-1)).numpy()
         before = history[slots]                                          # a copy
         value = residuals if residuals.ndim == 1 else residuals.reshape(-1)

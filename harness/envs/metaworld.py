@@ -207,11 +207,10 @@ class _MetaWorldFamily(LevelFamily):
         """``num_envs`` :class:`MultiLevelEnv` copies in a ``SyncVectorEnv``.
 
         Each copy builds one Sawyer env per task class and switches goals with ``set_task`` at
-        every reset, instead of one MuJoCo model per level (about 0.13 s and 21 MB each); the
-        episodes are the same as on fresh level envs. A step costs about 0.4 ms (reach-v3) to
-        0.7 ms (push-v3) of one core, far less than an agent's update per frame (an SAC update
-        with 256-wide networks is about 10 ms), so worker processes of an ``AsyncVectorEnv``
-        would save little and cost a process and a MuJoCo model per env.
+        every reset, instead of building one MuJoCo model per level; the episodes are the same
+        as on fresh level envs. A step costs far less than an agent's update per frame (an SAC
+        update with 256-wide networks; docs/measurements/throughput.md), so worker processes of
+        an ``AsyncVectorEnv`` would save little and cost a process and a MuJoCo model per env.
         """
         for level in levels:
             self._check_level(level)

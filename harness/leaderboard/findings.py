@@ -1,6 +1,6 @@
 """``FINDINGS.md``: what a store's runs answer, question by question, from the store alone.
 
-The questions are the published benchmark's (README "Findings"): the generalization gap per
+The questions are the published benchmark's (docs/leaderboard.md): the generalization gap per
 level family, how it moves with the number of training levels and with each regularizer,
 attention critics against their parameter-matched MLP, what each attack family does at each
 rate, each detector's AUROC and TPR@1%FPR with its robustness floor, what each defense

@@ -1,4 +1,4 @@
-"""Security metrics (``attack/*``) as pure functions; definitions in README "Security metrics".
+"""Security metrics (``attack/*``) as pure functions; definitions in docs/metrics.md.
 
 Budget accounting follows the poisoning literature's per-field costs (Zhang et al. 2020; see
 ``reference/security.md`` §5.4): written and consumed shares, and per-field magnitudes.

@@ -133,8 +133,8 @@ class RegularizerStack:
         """
         params = list(params)
         decay = sum(r.optimizer_options().get("weight_decay", 0.0) for r in self.regularizers)
-        # fused: one kernel for all parameters, ~0.1 ms less per update on CPU than the
-        # per-tensor loop (measured, bench/); same maths.
+        # fused: one kernel for all parameters instead of a per-tensor loop, cheaper per
+        # update on CPU; same maths.
         if not decay:
             return torch.optim.Adam(params, lr=lr, fused=True)
         groups = [{"params": [p for p in params if p.ndim >= 2], "weight_decay": decay},

@@ -119,9 +119,9 @@ def denormals_flushed() -> bool:
 
 
 def cpu_facts() -> dict[str, object]:
-    """What tells hosts apart when a run does not repeat bit for bit on another one (README
-    "Measured"): the CPU model, the vector instructions torch's kernels use, and numpy's
-    version (numpy is not pinned)."""
+    """What tells hosts apart when a run does not repeat bit for bit on another one
+    (docs/measurements/reproducibility.md): the CPU model, the vector instructions torch's
+    kernels use, and numpy's version (numpy is not pinned)."""
     model = platform.processor() or None
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as cpuinfo:
@@ -298,10 +298,9 @@ def set_numerics() -> None:
 
     Adam's moments of units that stop getting gradients (dead ReLUs) and the weights an L2
     term decays shrink geometrically into subnormals, which x86 computes with on a slow
-    microcode path. A value below 1.2e-38 cannot move a weight of normal size: measured on
-    CartPole, the quickstart DQN's weights came out bit-identical and dqn-l2's differed only
-    where they were subnormal, while dqn-l2 trained 2.1x and SAC updated 1.3x faster (README
-    "Measured"). Each run's provenance records the mode (:func:`denormals_flushed`).
+    microcode path. A value below 1.2e-38 cannot move a weight of normal size, so flushing
+    leaves results as they are and removes the slow path (docs/measurements/throughput.md,
+    "Subnormal floats"). Each run's provenance records the mode (:func:`denormals_flushed`).
     """
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)

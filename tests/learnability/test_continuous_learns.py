@@ -12,8 +12,8 @@ tests use 0, 1, 2):
 - ``dqn`` (DecQN, 3 bins per dimension): 5,000 frames, 3-step returns, [64, 64] critic, about
   5-6 s a seed: success/train >= 0.875 on 10 of 10 seeds.
 
-Per update SAC costs about 9 ms here (TorchRL's SACLoss, twin critics), TD3 about 6 ms and
-DecQN about 2.5 ms, so the actor-critics get fewer, larger updates.
+An SAC or TD3 update (TorchRL's losses, twin critics, batch 256) costs several DecQN updates
+(docs/measurements/throughput.md), so the actor-critics get fewer, larger updates.
 """
 
 from __future__ import annotations
