@@ -43,8 +43,8 @@ create table if not exists arrays (
     primary key (run_id, name)
 );
 """
-# ``arrays`` came after schema version 1 without changing what version 1 means: it is created
-# when missing, so older stores open unchanged and older readers ignore it.
+# ``arrays`` is optional within schema version 1: it is created when missing, so stores
+# without it open unchanged and readers that do not know it ignore it.
 
 
 class StoreError(RuntimeError):

@@ -399,8 +399,8 @@ class Suite:
         """Content hash of the validated suite (key order independent)."""
         data = self.model.model_dump(mode="json")
         for env in data["env"]:
-            # keys added after baselines were first written hash only when set, so a suite
-            # that does not use them keeps its hash (and its committed baselines)
+            # the narrowing keys hash only when set, so a suite that does not use them has
+            # the hash it had before they existed (and keeps its committed baselines)
             for key, default in _LATER_ENV_KEYS.items():
                 if env.get(key) == default:
                     env.pop(key)
