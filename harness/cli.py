@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     board.add_argument("--out", type=Path, default=None,
                        help="output folder (default: <results>/leaderboard)")
     board.add_argument("--findings", type=Path, default=None, metavar="PATH",
-                       help="also write the findings (Markdown, README \"Findings\") to PATH")
+                       help="also write the findings (Markdown; see docs/leaderboard.md) to PATH")
     board.add_argument("--suites", type=Path, default=Path("suites"), metavar="DIR",
                        help="where the findings look up <suite>.toml of each stored suite, "
                             "for its run count (default: suites)")

@@ -295,7 +295,7 @@ class _Findings:
         out = ["## The generalization gap per level family", "",
                "`gap` = `return/train` − `return/test` of the final greedy policy; "
                "`gap/normalized` = Ĵ_train − Ĵ_test with Ĵ = (J − J_rand) / (J_ref − J_rand) "
-               "(README \"Metrics\"). Baseline agents only (no regularizer, MLP critic), in "
+               "(docs/metrics.md, \"Generalization\"). Baseline agents only (no regularizer, MLP critic), in "
                "the suites without attacks.",
                ""]
         rows = [[c.key.suite, c.key.env, c.key.agent, str(len(c.runs)),
@@ -444,8 +444,8 @@ class _Findings:
         return ["## What each attack family does at each rate", "",
                 "`attack/impact` = 1 − (J_A − J_rand) / (J_clean − J_rand), `attack/brr` = "
                 "J_A / J_clean, `attack/asr_corrected` = (ASR − b) / (1 − b) with b the clean "
-                "policy's base rate; J_clean is the clean run of the same seed (README "
-                "\"Replay-buffer poisoning\").", "",
+                "policy's base rate; J_clean is the clean run of the same seed (docs/attacks.md, "
+                "\"Security metrics\").", "",
                 *_table(["suite", "env", "agent", "family", "rate", "attack", "seeds",
                          "attack/impact", "attack/brr", "attack/asr_corrected", "return/test"],
                         rows),
@@ -465,8 +465,8 @@ class _Findings:
                 "AUROC and TPR@1%FPR of each detector's scores against the ground-truth labels "
                 "of the attacked run, AUPRC with its chance level (prevalence), and pcr: among "
                 "poisoned transitions sampled at least once, the share whose pre-use score "
-                "exceeds the 99th percentile of the matched clean run's (README \"Detectors "
-                "and defenses\").", "",
+                "exceeds the 99th percentile of the matched clean run's (docs/detectors.md, "
+                "\"Detection metrics\").", "",
                 *_table(["suite", "env", "detector", "family", "rate", "attack", "seeds",
                          "auroc", "tpr@1%fpr", "auprc", "prevalence", "pcr"], table),
                 "### Robustness floor", "",
@@ -552,7 +552,7 @@ class _Findings:
                 "provenance's `cpu`); wall times compare only within one host. `flushed`: the "
                 "runs that computed with subnormal floats flushed to zero (their provenance "
                 "says so); a run stored before runs did that paid for subnormals, up to twice "
-                "the training time (README \"Measured\").", "",
+                "the training time (docs/measurements/throughput.md).", "",
                 *_table(["suite", "agent", "host", "runs", "frames", "cost/wall_s",
                          "cost/train_s", "cost/frames_per_s", "flushed"], rows),
                 "Hosts: " + "; ".join(legend) + ".", ""]
