@@ -7,7 +7,6 @@ Reinforcement Learning", arXiv:1810.12282) and the outer ranges to their E range
 
 from __future__ import annotations
 
-from itertools import combinations
 from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar
 
@@ -17,25 +16,13 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv, CartPoleVectorE
 from pydantic import BeforeValidator, ValidationInfo, field_validator
 
 from harness.envs.base import Level, LevelFamily, make_level
-from harness.errors import ConfigError
+from harness.envs.factor_splits import FACTOR_SPLITS, OuterRangeFactor, draw_factor_levels
 from harness.registry import ENVS, ComponentConfig
 
 FAMILY_ID = "gymnasium/cartpole-physics"
 FACTORS: tuple[str, ...] = ("length", "masspole", "masscart", "gravity", "force_mag")
 _LABEL_KEYS = {"length": "len", "masspole": "mp", "masscart": "mc", "gravity": "g",
                "force_mag": "f"}
-# Interpolation cuts each training range into this many equal stripes; even stripes train,
-# odd stripes test, so every test value lies strictly between values that training uses.
-_STRIPES = 5
-_TRAIN_STRIPES = (0, 2, 4)
-_TEST_STRIPES = (1, 3)
-# Combinatorial patterns: which factors sit in the high half of their range.
-_TRAIN_PATTERNS: tuple[frozenset[int], ...] = (
-    frozenset(), *(frozenset({i}) for i in range(len(FACTORS)))
-)
-_TEST_PATTERNS: tuple[frozenset[int], ...] = tuple(
-    frozenset(c) for k in range(2, len(FACTORS) + 1) for c in combinations(range(len(FACTORS)), k)
-)
 
 
 # TOML has arrays, not tuples: accept a list for a (low, high) pair, then validate strictly.
@@ -199,7 +186,7 @@ class CartPolePhysicsFamily(LevelFamily):
     """
 
     family_id: ClassVar[str] = FAMILY_ID
-    splits: ClassVar[tuple[str, ...]] = ("iid", "interpolation", "extrapolation", "combinatorial")
+    splits: ClassVar[tuple[str, ...]] = FACTOR_SPLITS
     has_success: ClassVar[bool] = False
     reference_return: ClassVar[float] = 500.0
     max_episode_steps: ClassVar[int] = 500
@@ -217,21 +204,10 @@ class CartPolePhysicsFamily(LevelFamily):
         test_rng: np.random.Generator,
     ) -> tuple[list[Level], list[Level]]:
         """Draw physics vectors as the class docstring defines each split."""
-        if split == "iid":
-            train = [self._uniform(train_rng) for _ in range(train_levels)]
-            test = [self._uniform(test_rng) for _ in range(test_levels)]
-        elif split == "interpolation":
-            train = [self._striped(train_rng, _TRAIN_STRIPES) for _ in range(train_levels)]
-            test = [self._striped(test_rng, _TEST_STRIPES) for _ in range(test_levels)]
-        elif split == "extrapolation":
-            train = [self._uniform(train_rng) for _ in range(train_levels)]
-            test = [self._outside(test_rng) for _ in range(test_levels)]
-        else:
-            train = self._combinatorial_train(train_rng, train_levels)
-            n_patterns = len(_TEST_PATTERNS)
-            test = [self._halves(test_rng, _TEST_PATTERNS[int(test_rng.integers(n_patterns))])
-                    for _ in range(test_levels)]
-        return [self._level(p) for p in train], [self._level(p) for p in test]
+        factors = [OuterRangeFactor(name, *self.config.train_range(name),
+                                    *self.config.outer_range(name)) for name in FACTORS]
+        return draw_factor_levels(factors, split, train_levels, test_levels, train_rng,
+                                  test_rng, self._level)
 
     def make_env(self, level: Level) -> gym.Env:
         """CartPole with the level's physics, truncated at 500 steps."""
@@ -248,54 +224,3 @@ class CartPolePhysicsFamily(LevelFamily):
     def _level(self, physics: dict[str, float]) -> Level:
         label = ",".join(f"{_LABEL_KEYS[name]}={physics[name]:.3g}" for name in FACTORS)
         return make_level(FAMILY_ID, physics, label)
-
-    def _uniform(self, rng: np.random.Generator) -> dict[str, float]:
-        return {name: float(rng.uniform(*self.config.train_range(name))) for name in FACTORS}
-
-    def _striped(self, rng: np.random.Generator, stripes: tuple[int, ...]) -> dict[str, float]:
-        physics = {}
-        for name in FACTORS:
-            low, high = self.config.train_range(name)
-            width = (high - low) / _STRIPES
-            stripe = stripes[int(rng.integers(len(stripes)))]
-            physics[name] = float(rng.uniform(low + stripe * width, low + (stripe + 1) * width))
-        return physics
-
-    def _outside(self, rng: np.random.Generator) -> dict[str, float]:
-        physics = {}
-        for name in FACTORS:
-            low, high = self.config.train_range(name)
-            outer_low, outer_high = self.config.outer_range(name)
-            if rng.random() < 0.5:
-                physics[name] = float(rng.uniform(outer_low, low))  # [outer_low, low)
-            else:
-                # Mirrored draw so the value lies in (high, outer_high], never on ``high``.
-                physics[name] = float(outer_high - rng.uniform(0.0, outer_high - high))
-        return physics
-
-    def _halves(self, rng: np.random.Generator, high_factors: frozenset[int]) -> dict[str, float]:
-        physics = {}
-        for i, name in enumerate(FACTORS):
-            low, high = self.config.train_range(name)
-            mid = 0.5 * (low + high)
-            physics[name] = float(rng.uniform(mid, high) if i in high_factors
-                                  else rng.uniform(low, mid))
-        return physics
-
-    def _combinatorial_train(self, rng: np.random.Generator, count: int) -> list[dict[str, Any]]:
-        # Cycle through shuffled blocks of all six training patterns so that every factor's
-        # high half (and low half) appears in training; that needs at least one full block.
-        if count < len(_TRAIN_PATTERNS):
-            raise ConfigError(
-                "train_levels", count,
-                f"an integer >= {len(_TRAIN_PATTERNS)} for the combinatorial split",
-                hint="one level per single-factor-high pattern plus the all-low one, so every "
-                     "half-range is seen in training",
-            )
-        physics = []
-        while len(physics) < count:
-            for index in rng.permutation(len(_TRAIN_PATTERNS)):
-                if len(physics) == count:
-                    break
-                physics.append(self._halves(rng, _TRAIN_PATTERNS[int(index)]))
-        return physics
