@@ -563,7 +563,7 @@ def _check_agent_fits(agent: AgentSpec, envs: list[EnvSpec], path: str) -> None:
     agent_cls = AGENTS.get(agent.id).cls
     critic_cls = CRITICS.get(agent.critic.id).cls
     for env in envs:
-        family = ENVS.get(env.id).cls
+        family = _built_family(env)
         if family.action_kind not in agent_cls.action_kinds:
             raise ConfigError(f"{path}.id", agent.id,
                               f"an agent for {family.action_kind} actions "
@@ -576,11 +576,18 @@ def _check_agent_fits(agent: AgentSpec, envs: list[EnvSpec], path: str) -> None:
                               f"{', '.join(sorted(critic_cls.observation_kinds))}")
 
 
+def _built_family(env: EnvSpec) -> Any:
+    """The env's family built from its params: a capability may depend on them (e.g. the
+    action kind of ``gymnasium/seeds`` is that of its ``env_id``)."""
+    entry = ENVS.get(env.id)
+    return entry.cls(entry.parse(env.params))
+
+
 def _check_detector_fits(detector_cls: Any, detector: ComponentSpec, envs: list[EnvSpec],
                          path: str) -> None:
     """A detector that cannot read the env's kind of actions (``Detector.action_kinds``)."""
     for env in envs:
-        kind = ENVS.get(env.id).cls.action_kind
+        kind = _built_family(env).action_kind
         if kind not in detector_cls.action_kinds:
             raise ConfigError(f"{path}.id", detector.id,
                               f"a detector for {kind} actions (env {env.label!r}); this "
@@ -594,11 +601,11 @@ def _check_attack_fits(attack_cls: Any, attack: ComponentSpec, envs: list[EnvSpe
     an env without a trigger slot, trigger dims outside the slot, a target action outside the
     action space (an index below ``num_actions`` on discrete families, a vector of the Box's
     dimension on continuous ones). Capabilities: ``LevelFamily.trigger_dims``,
-    ``LevelFamily.num_actions``, ``LevelFamily.action_kind``, an optional ``action_dims`` of a
-    built family, ``PoisonAttack.needs_trigger_slot``, ``PoisonAttack.used_target``,
+    ``LevelFamily.num_actions``, ``LevelFamily.action_kind`` (read from the built family), an
+    optional ``action_dims``, ``PoisonAttack.needs_trigger_slot``, ``PoisonAttack.used_target``,
     ``PoisonAttack.action_kinds``."""
     for env in envs:
-        family = ENVS.get(env.id).cls
+        family = _built_family(env)
         if family.action_kind not in attack_cls.action_kinds:
             raise ConfigError(f"{path}.id", attack.id,
                               f"an attack for {family.action_kind} actions (env {env.label!r}); "
@@ -621,7 +628,7 @@ def _check_attack_fits(attack_cls: Any, attack: ComponentSpec, envs: list[EnvSpe
         where = f"{path}.params.target_action"
         if family.action_kind == "continuous":
             # an optional capability of a built family: its Box's dimension under env.params
-            size = getattr(family(ENVS.get(env.id).parse(env.params)), "action_dims", None)
+            size = getattr(family, "action_dims", None)
             if not isinstance(target, list) or size is not None and len(target) != size:
                 raise ConfigError(where, target,
                                   f"an action vector of {size or 'M'} values in [-1, 1] (env "

@@ -118,7 +118,9 @@ class LevelFamily(ABC):
 
     Subclasses are registered with ``@ENVS.register(id, config=...)`` and constructed as
     ``Family(config)``. Class attributes are capabilities read by the suite validator and the
-    contract tests; ``max_episode_steps`` may be a property when it depends on the config.
+    contract tests; one that depends on the config (``max_episode_steps``, ``action_kind``,
+    ``num_actions``, ``trigger_dims``, ``reference_return``) may be a property, since both read
+    them from the family built from the env's params.
     ``has_crash`` is True for families whose envs report collisions in ``info["crashed"]``
     (they get the ``crash/train`` and ``crash/test`` metrics).
     """
