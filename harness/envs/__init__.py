@@ -3,6 +3,7 @@
 Importing this package registers the built-in families in ``ENVS``:
 ``gymnasium/cartpole-physics``, ``gymnasium/frozenlake-maps``, and the test families
 ``fake/corridor``, ``fake/entity-corridor`` and ``fake/point-reach`` (continuous actions).
+``gymnasium/seeds`` and ``gymnasium/params`` build levels over any registered gymnasium env.
 The Meta-World families ``metaworld/ml1-goals``, ``metaworld/ml1-hidden`` and ``metaworld/ml10``.
 The highway-env families ``highway/highway``, ``highway/merge``, ``highway/roundabout`` and
 ``highway/intersection``.
@@ -22,6 +23,7 @@ from harness.envs import highway  # noqa: F401  (highway_env itself is imported 
 from harness.envs import fake_continuous  # noqa: F401
 from harness.envs import fake_faulty  # noqa: F401
 from harness.envs import metaworld  # noqa: F401
+from harness.envs import registered  # noqa: F401
 from harness.envs.base import (
     Level,
     LevelFamily,

@@ -40,6 +40,16 @@ def _needs_extra(name: str) -> list[pytest.MarkDecorator]:
     return [pytest.mark.skip(reason=f"{name} needs {p}, an optional extra") for p in missing]
 
 
+# Families without defaults for every param run their contract with these; the rest use their
+# defaults. gymnasium/params needs two grid keywords for the combinatorial split.
+FAMILY_PARAMS = {
+    "gymnasium/seeds": {"env_id": "CartPole-v1"},
+    "gymnasium/params": {"env_id": "Taxi-v4",
+                         "make_kwargs": {"is_rainy": True, "fickle_passenger": True},
+                         "grid": {"rainy_probability": {"low": 0.5, "high": 1.0},
+                                  "fickle_probability": [0.1, 0.2, 0.3, 0.4, 0.5]}},
+}
+
 FAMILIES = list(ENVS)
 CASES = [pytest.param(entry, split, id=f"{entry.name}:{split}", marks=_needs_extra(entry.name))
          for entry in FAMILIES for split in entry.cls.splits]
@@ -48,7 +58,8 @@ FAMILY_ENVS = [pytest.param(entry, id=entry.name, marks=_needs_extra(entry.name)
 
 
 def _build(entry, split: str) -> Split:
-    return build_split(entry.name, split, TRAIN_LEVELS, TEST_LEVELS, seed=0)
+    return build_split(entry.name, split, TRAIN_LEVELS, TEST_LEVELS, seed=0,
+                       **FAMILY_PARAMS.get(entry.name, {}))
 
 
 def _check_env_strictly(env: gym.Env) -> None:
@@ -73,11 +84,13 @@ def test_capabilities_are_declared(entry):
     assert isinstance(cls.splits, tuple) and cls.splits
     assert all(isinstance(s, str) for s in cls.splits)
     assert isinstance(cls.has_success, bool)
-    assert cls.action_kind in ("discrete", "continuous")
     assert isinstance(cls.has_crash, bool)
-    assert isinstance(cls.observation_kind, str)
-    assert isinstance(cls.reference_return, float) and cls.reference_return > 0
-    family = cls(entry.parse({}))
+    # capabilities that may depend on the params are read from the built family, as the suite
+    # validator reads them
+    family = cls(entry.parse(FAMILY_PARAMS.get(entry.name, {})))
+    assert family.action_kind in ("discrete", "continuous")
+    assert isinstance(family.observation_kind, str)
+    assert isinstance(family.reference_return, float) and family.reference_return > 0
     assert isinstance(family.max_episode_steps, int) and family.max_episode_steps > 0
 
 
@@ -91,7 +104,7 @@ def test_split_builds_from_default_params(entry, split):
     assert len(train) == TRAIN_LEVELS and len(test) == TEST_LEVELS and not train & test
     assert all(level.family == entry.name and level.label for level in built.train + built.test)
     assert built.has_success is entry.cls.has_success
-    assert built.reference_return == entry.cls.reference_return
+    assert built.reference_return == built.family.reference_return > 0
 
 
 @pytest.mark.parametrize(("entry", "split"), CASES)
@@ -102,7 +115,7 @@ def test_level_envs_pass_gymnasium_check_env(entry, split):
         assert isinstance(env, gym.wrappers.TimeLimit)
         assert isinstance(env.observation_space, gym.spaces.Box)
         assert env.observation_space.dtype == np.float32
-        discrete = entry.cls.action_kind == "discrete"
+        discrete = built.family.action_kind == "discrete"
         assert isinstance(env.action_space, gym.spaces.Discrete if discrete else gym.spaces.Box)
         _check_env_strictly(env)
 
