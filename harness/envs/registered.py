@@ -142,7 +142,8 @@ def adapted_env(env_id: str, kwargs: Mapping[str, Any]) -> gym.Env:
                                            gym.spaces.Discrete(int(actions.n)))
     elif isinstance(actions, gym.spaces.Box) and not (np.all(actions.low == -1.0)
                                                       and np.all(actions.high == 1.0)):
-        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+        dtype = actions.dtype.type  # bounds of the Box's own dtype: no precision warning
+        env = gym.wrappers.RescaleAction(env, dtype(-1.0), dtype(1.0))
     # some envs (Taxi, CliffWalking) pay integer rewards; returns are floats
     return gym.wrappers.TransformReward(env, float)
 
@@ -171,7 +172,8 @@ def probe_spaces(env_id: str, kwargs: Mapping[str, Any], path: str) -> tuple[gym
     try:
         return _probe(env_id, json.dumps(dict(kwargs), sort_keys=True))
     except Exception as exc:  # noqa: BLE001  any failure of a third-party env
-        raise ConfigError(path, None, f"keywords that gym.make({env_id!r}) builds and resets an env with",
+        raise ConfigError(path, None,
+                          f"keywords that gym.make({env_id!r}) builds and resets an env with",
                           given_repr=f"gym.make({env_id!r}, **{dict(kwargs)!r}), which raised "
                                      f"{type(exc).__name__}: {exc}") from None
 
