@@ -504,6 +504,9 @@ def _cmd_list(args: argparse.Namespace, out: Console, err: Console) -> int:
         for entry in registry:
             out.print(f"  {entry.name:<30} {entry.summary}", markup=False)
             for name, field in entry.config.model_fields.items():
+                if field.is_required():
+                    out.print(f"      {name} (required)", markup=False)
+                    continue
                 default = field.get_default(call_default_factory=True)
                 out.print(f"      {name} = {default!r}", markup=False)
     return EXIT_OK

@@ -415,6 +415,7 @@ def test_list_prints_every_kind_and_the_builtins(capsys) -> None:  # noqa: ANN00
                  "fake/corridor"):
         assert f"  {name} " in out, name
     assert "n_step = 1" in out  # parameters with their defaults
+    assert "env_id (required)" in out  # gymnasium/seeds and gymnasium/params have no default
 
 
 # -- subprocess -------------------------------------------------------------------------------
