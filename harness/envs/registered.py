@@ -29,14 +29,14 @@ import importlib
 import inspect
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from pydantic import AfterValidator, Field, JsonValue, ValidationInfo, field_validator
 
-from harness.envs.base import Level, LevelFamily, make_level
+from harness.envs.base import Level, LevelFamily, MultiLevelEnv, make_level
 from harness.envs.factor_splits import (
     FACTOR_SPLITS,
     ChoiceFactor,
@@ -411,6 +411,21 @@ class LevelSeedEnv(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, info
 
 
+class SeedLevelsEnv(MultiLevelEnv):
+    """:class:`MultiLevelEnv` over seed levels of one env, with a single inner env.
+
+    Every level is the same env with another reset seed, so the env that ``make_env`` builds
+    for the first level plays each drawn level (its :class:`LevelSeedEnv` seed is switched)
+    instead of one env per level; the episodes are those of a ``MultiLevelEnv``.
+    """
+
+    def _env_for(self, index: int) -> gym.Env:
+        env = self._envs[0]
+        assert env is not None  # built by MultiLevelEnv.__init__
+        env.set_wrapper_attr("level_seed", int(self.levels[index].params["seed"]))
+        return env
+
+
 @ENVS.register(SEEDS_ID, config=GymSeedsConfig)
 class GymSeedsFamily(_RegisteredEnvFamily):
     """Any gymnasium env, one level per reset seed (Procgen-style seed levels); split ``iid``.
@@ -449,6 +464,14 @@ class GymSeedsFamily(_RegisteredEnvFamily):
         self._check_level(level)
         env = adapted_env(level.params["env_id"], level.params["kwargs"])
         return self._time_limited(LevelSeedEnv(env, level.params["seed"]))
+
+    def make_vector_env(self, levels: Sequence[Level], num_envs: int) -> gym.vector.VectorEnv:
+        """``num_envs`` :class:`SeedLevelsEnv` copies in a same-step ``SyncVectorEnv``."""
+        def make() -> gym.Env:
+            return SeedLevelsEnv(self.make_env, levels)
+
+        return gym.vector.SyncVectorEnv([make] * num_envs,
+                                        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
     def _level(self, seed: int) -> Level:
         params = {"env_id": self.config.env_id, "kwargs": dict(self.config.make_kwargs),

@@ -10,9 +10,9 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from harness.envs import build_split
+from harness.envs import MultiLevelEnv, build_split
 from harness.envs.factor_splits import STRIPES
-from harness.envs.registered import SEED_SPACE, LevelSeedEnv, adapted_env
+from harness.envs.registered import SEED_SPACE, LevelSeedEnv, SeedLevelsEnv, adapted_env
 from harness.errors import ConfigError
 
 PENDULUM = {"env_id": "Pendulum-v1", "grid": {"g": {"low": 2.0, "high": 12.0}}}
@@ -249,3 +249,18 @@ def test_a_grid_that_splits_too_few_values_is_located() -> None:
                                           r"interpolation split"):
         build_split("gymnasium/params", "interpolation", 2, 1, seed=0, env_id="Pendulum-v1",
                     grid={"g": [1.0, 2.0]})
+
+
+def test_one_env_plays_every_training_seed_as_separate_level_envs_would() -> None:
+    split = _seeds(train=5, test=1)
+    shared = SeedLevelsEnv(split.make_env, split.train)
+    separate = MultiLevelEnv(split.make_env, split.train)
+    shared.reset(seed=3)
+    separate.reset(seed=3)
+    for _ in range(6):
+        (a, info_a), (b, info_b) = shared.reset(), separate.reset()
+        assert info_a["level"] == info_b["level"]
+        np.testing.assert_array_equal(a, b)
+        for action in (0, 1, 1):
+            np.testing.assert_array_equal(shared.step(action)[0], separate.step(action)[0])
+    assert sum(env is not None for env in shared._envs) == 1
