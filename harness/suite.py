@@ -35,7 +35,9 @@ from harness.registry import (
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+    # attribute docstrings are the fields' descriptions (``bellwether schema``)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False,
+                              use_attribute_docstrings=True)
 
 
 Label = Annotated[str, Field(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.+\-\[\]=,@ ]+$")]
@@ -45,8 +47,11 @@ class SuiteSection(_Strict):
     """``[suite]``: the suite's name and seeds (a list, or n meaning 0..n-1)."""
 
     name: Label
+    """The suite's name: results, baselines and the leaderboard are keyed by it."""
     seeds: list[Annotated[int, Field(ge=0)]] | Annotated[int, Field(ge=1, le=1000)]
+    """A list of distinct seeds, or a count n meaning seeds 0..n-1."""
     description: str = ""
+    """Free text shown with the suite."""
 
     @field_validator("seeds")
     @classmethod
@@ -75,7 +80,9 @@ class TierBudget(_Strict):
     """``[budget.tiers.<tier>]``: overrides of ``frames`` / ``eval_episodes`` for one tier."""
 
     frames: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
+    """Environment frames per run in this tier (default: scaled from ``[budget]``)."""
     eval_episodes: Annotated[int, Field(gt=0, le=1000)] | None = None
+    """Greedy episodes per level in this tier (default: scaled from ``[budget]``)."""
 
 
 class BudgetSection(_Strict):
@@ -86,15 +93,20 @@ class BudgetSection(_Strict):
     """
 
     frames: Annotated[int, Field(gt=0, le=100_000_000)]
+    """Environment frames per run."""
     eval_episodes: Annotated[int, Field(gt=0, le=1000)] = 5
+    """Greedy episodes per training and per test level at the end of training."""
     tiers: dict[Tier, TierBudget] = Field(default_factory=dict)
+    """Per-tier overrides (``smoke``, ``sanity``, ``full``) of ``frames`` / ``eval_episodes``."""
 
 
 class ComponentRef(_Strict):
     """``{ id = "...", params = {...} }`` for a critic or regularizer."""
 
     id: str
+    """A registered component (``bellwether list``)."""
     params: dict[str, Any] = Field(default_factory=dict)
+    """The component's parameters, checked by its config model; omitted keys take defaults."""
 
 
 LevelCount = Annotated[int, Field(gt=0, le=100_000)]
@@ -104,17 +116,24 @@ class EnvEntry(_Strict):
     """``[[env]]``: a level family, its split and level counts."""
 
     id: str
+    """A registered level family (``bellwether list``)."""
     split: str
-    # A list sweeps the number of training levels: one env entry per value.
+    """One of the family's splits, e.g. ``iid``, ``interpolation``, ``extrapolation``."""
     train_levels: LevelCount | Annotated[list[LevelCount], Field(min_length=1)] = 16
+    """Training levels; a list sweeps the count: one env entry per value."""
     test_levels: LevelCount = 16
+    """Held-out test levels, disjoint from the training levels."""
     level_seed: Annotated[int, Field(ge=0)] = 0
+    """Seed of the level draw: every run of the suite sees the same levels."""
     params: dict[str, Any] = Field(default_factory=dict)
+    """The family's parameters, checked by its config model; omitted keys take defaults."""
     name: Label | None = None
-    # The [[agent]] names that train on this env (default: every agent), and whether the
-    # [[attack]] and defense entries cross it (false: only its clean, undefended runs).
+    """Label in results and the leaderboard (default: the id)."""
     agents: Annotated[list[Label], Field(min_length=1)] | None = None
+    """The ``[[agent]]`` names that train on this env (default: every agent)."""
     attacks: bool = True
+    """Whether the ``[[attack]]`` and defense entries cross this env (false: only its clean,
+    undefended runs)."""
 
     @field_validator("train_levels")
     @classmethod
@@ -131,27 +150,36 @@ class EnvEntry(_Strict):
 class CriticRef(ComponentRef):
     """``critic = { id = "...", params = {...}, match_params_of = "mlp" }``."""
 
-    # Scale this critic's widths so that its Q-network has about as many parameters as the
-    # named critic's with its defaults (parameter-matched architecture comparisons).
     match_params_of: str | None = None
+    """A critic id: scale this critic's widths so that its Q-network has about as many
+    parameters as the named critic's with its defaults (parameter-matched comparisons)."""
 
 
 class AgentEntry(_Strict):
     """``[[agent]]``: a labelled agent with its critic and regularizers."""
 
     name: Label
+    """Label in results and the leaderboard (unique among the agents)."""
     id: str
+    """A registered agent (``bellwether list``)."""
     params: dict[str, Any] = Field(default_factory=dict)
+    """The agent's parameters, checked by its config model; omitted keys take defaults."""
     critic: CriticRef = Field(default_factory=lambda: CriticRef(id="mlp"))
+    """The Q-network body (default: ``{ id = "mlp" }``)."""
     regularizers: list[ComponentRef] = Field(default_factory=list)
+    """Regularizers applied to the critic, in order."""
 
 
 class AttackEntry(_Strict):
     """``[[attack]]``: a poisoning family; a clean run is always included as well."""
 
     id: str
+    """A registered attack (``bellwether list``)."""
     params: dict[str, Any] = Field(default_factory=dict)
+    """The attack's parameters, checked by its config model; omitted keys take defaults."""
     name: Label | None = None
+    """Label in results and the leaderboard (default: the id, with differing params
+    appended when ids repeat)."""
 
 
 class DetectorEntry(_Strict):
@@ -163,11 +191,18 @@ class DetectorEntry(_Strict):
     """
 
     id: str
+    """A registered detector (``bellwether list``)."""
     params: dict[str, Any] = Field(default_factory=dict)
+    """The detector's parameters, checked by its config model; omitted keys take defaults."""
     name: Label | None = None
+    """Label in results and the leaderboard (default: the id)."""
     mode: Literal["drop", "downweight"] | None = None
+    """Makes the detector a defense: drop flagged transitions from the loss, or downweight
+    them (unset: the detector only scores)."""
     weight: Annotated[float, Field(gt=0.0, lt=1.0)] | None = None
+    """``mode = "downweight"`` only: the loss weight of a flagged transition (default 0.1)."""
     threshold: Annotated[float, Field(gt=0.0)] | None = None
+    """Defenses only: the modified z-score above which a transition is flagged (default 3.5)."""
 
     @model_validator(mode="after")
     def _weight_needs_downweight(self) -> DetectorEntry:
@@ -182,14 +217,21 @@ class ExpectEntry(_Strict):
     """``[[expect]]``: a bound on a statistic of a metric over the matching runs."""
 
     metric: str
+    """A metric name (docs: metric names), e.g. ``return/test`` or ``detect/td_residual/auroc``."""
     stat: Literal["iqm", "mean", "median", "min"] = "iqm"
+    """The statistic over the matching runs' values."""
     where: dict[Literal["env", "agent", "attack", "defense"], str] = Field(default_factory=dict)
+    """Labels the runs must have (``attack`` and ``defense`` also take ``"none"``)."""
     min: float | None = None
+    """Lower bound on the statistic."""
     max: float | None = None
-    # The baseline gate (harness/gate.py): tolerated worsening, test level, which way is better.
+    """Upper bound on the statistic."""
     margin: Annotated[float, Field(ge=0)] = 0.0
+    """Baseline gate: tolerated worsening, in the metric's units."""
     alpha: Annotated[float, Field(gt=0, le=0.5)] = 0.05
+    """Baseline gate: level of the one-sided test."""
     direction: Literal["higher", "lower"] | None = None
+    """Baseline gate: which way is better (default: higher when ``min`` is set, else lower)."""
 
     @model_validator(mode="after")
     def _has_bound(self) -> ExpectEntry:
@@ -206,15 +248,23 @@ class ExpectEntry(_Strict):
 
 
 class SuiteModel(_Strict):
-    """The whole file."""
+    """A Bellwether suite: the run matrix env × agent × (none + attacks) × (no defense +
+    defenses) × seed, its budget and its expectations."""
 
     suite: SuiteSection
+    """``[suite]``: name and seeds."""
     budget: BudgetSection
+    """``[budget]``: frames per run and evaluation episodes."""
     env: Annotated[list[EnvEntry], Field(min_length=1)]
+    """``[[env]]``: one or more level families with their splits."""
     agent: Annotated[list[AgentEntry], Field(min_length=1)]
+    """``[[agent]]``: one or more labelled agents."""
     attack: list[AttackEntry] = Field(default_factory=list)
+    """``[[attack]]``: replay-buffer poisoning families (a clean run is always included)."""
     detector: list[DetectorEntry] = Field(default_factory=list)
+    """``[[detector]]``: detectors scored on every run; with ``mode``, defenses."""
     expect: list[ExpectEntry] = Field(default_factory=list)
+    """``[[expect]]``: bounds on a statistic of a metric over the matching runs."""
 
 
 # -- resolved specs ---------------------------------------------------------------------------
