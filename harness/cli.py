@@ -1,4 +1,4 @@
-"""The ``bellwether`` command: run | validate | leaderboard | compare | list.
+"""The ``bellwether`` command: run | validate | leaderboard | compare | list | schema.
 
 Exit codes: 0 every run ok, 1 some run failed or diverged (or the store or leaderboard could
 not be written after runs finished), 2 a config or usage error (and then nothing is written),
@@ -62,6 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     validate = sub.add_parser("validate", help="check a suite without running anything")
     validate.add_argument("suite", type=Path)
+
+    schema = sub.add_parser("schema", help="write the JSON Schema of the suite format (for "
+                                           "editors: completion and checks while typing)")
+    schema.add_argument("--output", type=Path, default=None, metavar="FILE",
+                        help="write the schema to FILE (default: standard output)")
 
     board = sub.add_parser("leaderboard", help="rebuild the leaderboard from the store")
     board.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
@@ -274,7 +279,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Console(highlight=False, soft_wrap=True)
     err = Console(stderr=True, highlight=False, soft_wrap=True)
     handler = {"run": _cmd_run, "validate": _cmd_validate, "leaderboard": _cmd_leaderboard,
-               "compare": _cmd_compare, "list": _cmd_list}[args.command]
+               "compare": _cmd_compare, "list": _cmd_list, "schema": _cmd_schema}[args.command]
     try:
         return handler(args, out, err)
     except KeyboardInterrupt:  # outside the runs (those report their own summary)
@@ -506,6 +511,26 @@ def _cmd_list(args: argparse.Namespace, out: Console, err: Console) -> int:
             for name, field in entry.config.model_fields.items():
                 default = field.get_default(call_default_factory=True)
                 out.print(f"      {name} = {default!r}", markup=False)
+    return EXIT_OK
+
+
+def _cmd_schema(args: argparse.Namespace, out: Console, err: Console) -> int:
+    import json
+
+    from harness.schema import suite_schema
+
+    text = json.dumps(suite_schema(), indent=2, ensure_ascii=False) + "\n"
+    if args.output is None:
+        sys.stdout.write(text)
+        return EXIT_OK
+    try:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        err.print(f"error: --output: {args.output}: cannot write the schema ({exc.strerror})",
+                  markup=False)
+        return EXIT_CONFIG
+    out.print(f"schema: {args.output}", markup=False)
     return EXIT_OK
 
 
