@@ -1,6 +1,8 @@
 # make demo  - create .venv if missing, install torch (pinned) then Bellwether, run the quickstart
 # make test  - same venv, run the test suite
 # make bench - throughput benchmark against a plain-PyTorch reference loop
+# make docs  - the documentation site into site/ (mkdocs build --strict: a broken link or anchor,
+#              or a page missing from the nav, fails the build)
 # make publish - every benchmark suite at its full budget into results/publish (hours; resumable),
 #                then the bench numbers, results/leaderboard/ and results/FINDINGS.md from that store
 # make tables  - only the last step: results/leaderboard/ and results/FINDINGS.md from the store
@@ -9,8 +11,9 @@ PYTHON ?= python3.11
 VENV ?= .venv
 # torchrl 0.15's compiled extension (prioritized replay) matches this torch; override with care.
 TORCH_VERSION ?= 2.14.1
-# The tests cover highway-env, Meta-World and the Ray executor, so the venv gets every extra;
-# EXTRAS=dev gives a lean venv whose tests of those parts skip with the reason.
+# The tests cover highway-env, Meta-World and the Ray executor, so the venv gets every extra
+# (docs included, for make docs); EXTRAS=dev gives a lean venv whose tests of those parts skip
+# with the reason.
 EXTRAS ?= all
 # make test's pytest workers (pytest-xdist; "auto": one per CPU). Each takes a whole test file,
 # so a file's module fixtures run once, in tests/conftest.py's order (long tiers first; xdist's
@@ -30,7 +33,7 @@ PUBLISH_BENCH := results/bench/throughput.json results/bench/highway_throughput.
 TABLES_ARGS = --results $(PUBLISH_RESULTS) $(addprefix --bench ,$(PUBLISH_BENCH)) \
 	$(addprefix --expect ,$(PUBLISH_SUITES))
 
-.PHONY: demo test bench publish tables check-tables install clean-results
+.PHONY: demo test bench docs publish tables check-tables install clean-results
 
 install: $(STAMP)
 
@@ -52,6 +55,10 @@ test: install
 
 bench: install
 	$(BIN)/python bench/throughput.py
+
+# NO_MKDOCS_2_WARNING silences Material's end-of-life notice, which is no problem of the pages
+docs: install
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 publish: install
 	status=0; for suite in $(PUBLISH_SUITES); do \
