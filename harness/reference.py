@@ -249,8 +249,13 @@ def _first_paragraph(doc: str | None) -> str:
 _CODE_SPAN = re.compile(r"(`+)(.+?)\1")
 
 
+_SPHINX_ROLE = re.compile(r":(?:py:)?(?:class|func|meth|mod|attr|data|obj|exc):`~?([^`]+)`")
+
+
 def _escape(text: str) -> str:
-    """Escape Markdown emphasis and HTML outside code spans; RST ``x`` becomes `x`."""
+    """Escape Markdown emphasis and HTML outside code spans; RST ``x`` and Sphinx roles
+    (:class:`x`) become `x`."""
+    text = _SPHINX_ROLE.sub(lambda m: f"``{m.group(1)}``", text)
     out, last = [], 0
     for match in _CODE_SPAN.finditer(text):
         out.append(re.sub(r"([*_<\\])", r"\\\1", text[last:match.start()]))

@@ -116,3 +116,8 @@ def test_the_generated_pages_are_in_the_nav_and_not_in_the_repository() -> None:
         assert f"reference/{name}" in nav
         assert not (ROOT / "docs" / "reference" / name).exists(), "generated, not typed"
     assert "docs/hooks/reference.py" in config["hooks"]
+
+
+def test_docstring_markup_becomes_markdown() -> None:
+    assert reference._escape(":class:`~harness.x.A` of ``b`` with *c* and <d>") == \
+        r"`harness.x.A` of `b` with \*c\* and \<d>"
