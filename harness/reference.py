@@ -132,27 +132,34 @@ def type_text(annotation: Any) -> str:
     return getattr(annotation, "__name__", str(annotation))
 
 
+METRIC_GROUPS = (
+    ("Generalization", "generalization", names.GENERALIZATION_METRICS,
+     "Per run, from the greedy evaluation on the training and the held-out test levels.",
+     ("generalization",)),
+    ("Security", "security", names.SECURITY_METRICS,
+     "Per attacked run (`attack/*`) and per defended run (`defense/*`).",
+     ("security", "defenses")),
+    ("Cost and diagnostics", "cost", names.COST_METRICS,
+     "Per run: wall times, throughput, Q-value diagnostics and critic size.", ("cost",)),
+    ("Detection", "detection", tuple(f"detect/<detector>/{m}" for m in names.DETECTOR_METRICS),
+     "Per run and per `[[detector]]` entry; `<detector>` is the entry's label (its `name`, "
+     "default its id).", ("detection",)),
+)
+"""Title, anchor, names, scope and the metrics page's sections defining each group (a
+heading that moves there fails the strict docs build)."""
+
+
 def render_metric_names_page() -> str:
-    """Every metric name Bellwether writes, by group; their definitions are on the metrics
-    page."""
-    groups = [
-        ("Generalization", "generalization", names.GENERALIZATION_METRICS,
-         "Per run, from the greedy evaluation on the training and the held-out test levels."),
-        ("Security", "security", names.SECURITY_METRICS,
-         "Per attacked run (`attack/*`) and per defended run (`defense/*`)."),
-        ("Cost and diagnostics", "cost", names.COST_METRICS,
-         "Per run: wall times, throughput, Q-value diagnostics and critic size."),
-        ("Detection", "detection",
-         tuple(f"detect/<detector>/{m}" for m in names.DETECTOR_METRICS),
-         "Per run and per `[[detector]]` entry; `<detector>` is the entry's label (its "
-         "`name`, default its id)."),
-    ]
+    """Every metric name Bellwether writes, by group, linked to the metrics page's
+    definitions."""
     lines = ["# Metric names", "",
              "The names a run writes to the store, and what `[[expect]] metric` accepts: "
              "`bellwether validate` rejects any other name. Their definitions are on the "
              "[metrics](../metrics.md) page.", ""]
-    for title, anchor, group, intro in groups:
-        lines += [f"## {title} {{ #{anchor} }}", "", intro, ""]
+    for title, anchor, group, scope, sections in METRIC_GROUPS:
+        links = " and ".join(f"[{section.capitalize()}](../metrics.md#{section})"
+                             for section in sections)
+        lines += [f"## {title} {{ #{anchor} }}", "", f"{scope} Definitions: {links}.", ""]
         lines += [f"- `{metric}`" for metric in group]
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"

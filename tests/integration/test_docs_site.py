@@ -8,6 +8,7 @@ anchors and links) apart from what the pages say; ``make docs`` builds the real 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -44,11 +45,17 @@ def site_with_stand_ins(tmp_path: Path, extra: str = "") -> Path:
     shutil.copytree(ROOT / "docs" / "hooks", site / "docs" / "hooks")
     config = yaml.safe_load((ROOT / "mkdocs.yml").read_text(encoding="utf-8"))
     generated = {f"reference/{name}" for name in reference.PAGES}
+    # the sections of hand-written pages that the generated pages link to
+    anchors: dict[str, list[str]] = {}
+    for render in reference.PAGES.values():
+        for page, anchor in re.findall(r"\]\(\.\./([\w/.-]+\.md)#([\w-]+)\)", render()):
+            anchors.setdefault(page, []).append(anchor)
     for page in nav_pages(config["nav"]):
         if page not in generated:
             path = site / "docs" / page
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(f"# {page}\n" + (extra if page == "index.md" else ""),
+            sections = "".join(f"\n## {a}\n" for a in dict.fromkeys(anchors.get(page, [])))
+            path.write_text(f"# {page}\n{sections}" + (extra if page == "index.md" else ""),
                             encoding="utf-8")
     return site
 

@@ -121,3 +121,11 @@ def test_the_generated_pages_are_in_the_nav_and_not_in_the_repository() -> None:
 def test_docstring_markup_becomes_markdown() -> None:
     assert reference._escape(":class:`~harness.x.A` of ``b`` with *c* and <d>") == \
         r"`harness.x.A` of `b` with \*c\* and \<d>"
+
+
+def test_the_metric_groups_link_to_sections_of_the_metrics_page() -> None:
+    headings = re.findall(r"^#+ (.+?)\s*$", (ROOT / "docs" / "metrics.md").read_text("utf-8"),
+                          re.MULTILINE)
+    slugs = {re.sub(r"[^\w-]", "", heading.lower().replace(" ", "-")) for heading in headings}
+    for *_, sections in reference.METRIC_GROUPS:
+        assert set(sections) <= slugs
