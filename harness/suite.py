@@ -18,7 +18,15 @@ from importlib import metadata
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    field_validator,
+    model_validator,
+)
 
 from harness.errors import ConfigError
 from harness.metrics.names import is_known_metric
@@ -41,6 +49,9 @@ class _Strict(BaseModel):
 Label = Annotated[str, Field(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.+\-\[\]=,@ ]+$")]
 
 
+SEEDS_ALLOWED = "an integer from 1 to 1000, or a list of distinct non-negative integers"
+
+
 class SuiteSection(_Strict):
     """``[suite]``: the suite's name and seeds (a list, or n meaning 0..n-1)."""
 
@@ -48,12 +59,17 @@ class SuiteSection(_Strict):
     seeds: list[Annotated[int, Field(ge=0)]] | Annotated[int, Field(ge=1, le=1000)]
     description: str = ""
 
-    @field_validator("seeds")
+    @field_validator("seeds", mode="wrap")
     @classmethod
-    def _unique_seeds(cls, seeds: list[int] | int) -> list[int] | int:
-        if isinstance(seeds, list) and (not seeds or len(set(seeds)) != len(seeds)):
-            raise ValueError("a non-empty list of distinct seeds, or a count n >= 1")
-        return seeds
+    def _seeds(cls, seeds: Any, handler: ValidatorFunctionWrapHandler) -> list[int] | int:
+        # One sentence for the whole union instead of one error per member of it.
+        try:
+            checked = handler(seeds)
+        except ValidationError:
+            raise ValueError(SEEDS_ALLOWED) from None
+        if isinstance(checked, list) and (not checked or len(set(checked)) != len(checked)):
+            raise ValueError(SEEDS_ALLOWED)
+        return checked
 
     @property
     def seed_list(self) -> list[int]:
