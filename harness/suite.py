@@ -435,19 +435,59 @@ def load_suite(path: str | Path) -> Suite:
     """
     file = Path(path)
     try:
-        text = file.read_text(encoding="utf-8")
+        raw = file.read_bytes()
     except OSError as exc:
         raise ConfigError("", str(file), "a readable suite file",
                           given_repr=f"{file} ({exc.strerror})", file=file) from None
+    try:
+        # utf-8-sig: a byte order mark, as some Windows editors write, is not part of the TOML
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        column = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise ConfigError("", None, "a UTF-8 text file (TOML)",
+                          given_repr=f"bytes that are not UTF-8 (byte 0x{raw[exc.start]:02x} "
+                                     f"at line {line}, column {column})", file=file) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("", None, "valid TOML", given_repr=f"malformed TOML ({exc})",
                           file=file) from None
+    except RecursionError:
+        raise ConfigError("", None, NESTING_ALLOWED, given_repr="values nested too deeply to "
+                          "parse", file=file) from None
     try:
+        _check_nesting(data)
         return _validate(data, file)
     except ConfigError as exc:
         raise exc.in_file(file) from None
+
+
+MAX_NESTING = 32
+"""Deepest nesting of tables and arrays a suite may use (suites need a handful of levels;
+deeper values would exhaust the recursion of validation and hashing)."""
+NESTING_ALLOWED = f"tables and arrays nested at most {MAX_NESTING} deep"
+
+
+def _check_nesting(data: Mapping[str, Any]) -> None:
+    """Refuse values nested deeper than :data:`MAX_NESTING` (walked without recursion).
+
+    Raises:
+        ConfigError: at the dotted path of the first value that is one level too deep.
+    """
+    pending: list[tuple[Any, str, int]] = [(data, "", 0)]
+    while pending:
+        value, path, depth = pending.pop()
+        if isinstance(value, dict):
+            children = [(v, f"{path}.{k}" if path else str(k)) for k, v in value.items()]
+        elif isinstance(value, list):
+            children = [(v, f"{path}[{i}]") for i, v in enumerate(value)]
+        else:
+            continue
+        if depth == MAX_NESTING and children:
+            raise ConfigError(path, None, NESTING_ALLOWED,
+                              given_repr=f"values nested more than {MAX_NESTING} deep")
+        pending.extend((child, where, depth + 1) for child, where in children)
 
 
 def _validate(data: Mapping[str, Any], file: Path) -> Suite:

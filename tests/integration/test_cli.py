@@ -78,6 +78,11 @@ BAD_INPUTS = [
     pytest.param('seeds = [0, 1]', 'seeds = [0, 0]', "suite.seeds", None, id="repeated-seed"),
     pytest.param('split = "iid"', 'split = "idd"', "env[0].split", "did you mean 'iid'",
                  id="unknown-split"),
+    pytest.param('seeds = [0, 1]', 'seeds = 0', "suite.seeds",
+                 "an integer from 1 to 1000, or a list of distinct non-negative integers",
+                 id="zero-seeds"),
+    pytest.param('frames = 400', 'frmes = 400', "budget.frmes", "did you mean 'frames'",
+                 id="misspelled-required-key"),
 ]
 
 
@@ -108,6 +113,31 @@ def test_bad_input_exits_2_naming_file_and_path_and_writes_nothing(
     assert "allowed" in message
     assert not (results / STORE_FILENAME).exists()
     assert not results.exists()
+
+
+@pytest.mark.parametrize("damage, detail", [
+    (lambda text: text.replace(b'"tiny"', b'"tiny\xff"'), "not UTF-8"),
+    (lambda text: text + b"\n[suite.x]\ny = " + b"[" * 2000 + b"]" * 2000 + b"\n",
+     "nested at most"),
+], ids=["not-utf8", "deep-nesting"])
+def test_unreadable_text_exits_2_without_a_traceback_and_writes_nothing(
+        damage, detail: str, tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    bad = tiny_suite.with_name("bad.toml")
+    bad.write_bytes(damage(tiny_suite.read_bytes()))
+    results = tmp_path / "results"
+    code, _, err = run_cli(capsys, "run", bad, "--results", results, "--executor", "serial")
+    assert code == 2
+    assert one_line(err).startswith(f"error: {bad}: <top>: given ")
+    assert detail in err and "Traceback" not in err
+    assert not results.exists()
+
+
+def test_a_suite_with_a_byte_order_mark_validates(tiny_suite: Path, capsys) -> None:  # noqa: ANN001
+    bom = tiny_suite.with_name("bom.toml")
+    bom.write_bytes(b"\xef\xbb\xbf" + tiny_suite.read_bytes())
+    code, out, err = run_cli(capsys, "validate", bom)
+    assert code == 0, err
+    assert "2 runs" in out
 
 
 def test_a_missing_suite_file_exits_2(tmp_path: Path, capsys) -> None:  # noqa: ANN001
