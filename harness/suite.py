@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -46,7 +47,11 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
-Label = Annotated[str, Field(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.+\-\[\]=,@ ]+$")]
+LABEL_PATTERN = r"^[A-Za-z0-9_.+\-\[\]=,@ ]+$"
+LABEL_MAX = 80
+LABEL_ALLOWED = (f"a name of 1 to {LABEL_MAX} characters: letters, digits, spaces and "
+                 "_ . + - [ ] = , @")
+Label = Annotated[str, Field(min_length=1, max_length=LABEL_MAX, pattern=LABEL_PATTERN)]
 
 
 SEEDS_ALLOWED = "an integer from 1 to 1000, or a list of distinct non-negative integers"
@@ -499,7 +504,7 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
     from attacks import ATTACKS
 
     entries = [(i, spec) for i, e in enumerate(model.env) for spec in _resolve_env(e, f"env[{i}]")]
-    envs = _relabel_envs([spec for _, spec in entries])
+    envs = _relabel_envs([spec for _, spec in entries], [f"env[{i}]" for i, _ in entries])
     agents = [_resolve_agent(a, f"agent[{i}]") for i, a in enumerate(model.agent)]
     _reject_duplicate_labels([a.label for a in agents], "agent", "name")
     rules = _env_rules(model, [i for i, _ in entries], envs, [a.label for a in agents])
@@ -579,7 +584,7 @@ def _resolve_env(env: EnvEntry, path: str) -> list[EnvSpec]:
             raise exc.under(path) from None
         label = env.name or env.id
         if sweep and env.name:
-            label = f"{env.name}[train_levels={train_levels}]"
+            label = _built_label(env.name, f"train_levels={train_levels}", path)
         specs.append(EnvSpec(id=env.id, label=label, split=env.split, train_levels=train_levels,
                              test_levels=env.test_levels, level_seed=env.level_seed,
                              params=config.model_dump(mode="json")))
@@ -697,23 +702,25 @@ def _env_label_fields(env: EnvSpec) -> dict[str, Any]:
             "level_seed": env.level_seed, **env.params}
 
 
-def _relabel_envs(envs: list[EnvSpec]) -> list[EnvSpec]:
+def _relabel_envs(envs: list[EnvSpec], paths: list[str]) -> list[EnvSpec]:
     labels = _disambiguated([e.id for e in envs], [_env_label_fields(e) for e in envs],
-                            [e.label if e.label != e.id else None for e in envs])
+                            [e.label if e.label != e.id else None for e in envs], paths)
     _reject_duplicate_labels(labels, "env", "name")
     return [e.model_copy(update={"label": label}) for e, label in zip(envs, labels)]
 
 
 def _relabel(specs: list[ComponentSpec], names: list[str | None], kind: str) -> list[ComponentSpec]:
-    labels = _disambiguated([s.id for s in specs], [s.params for s in specs], names)
+    labels = _disambiguated([s.id for s in specs], [s.params for s in specs], names,
+                            [f"{kind}[{i}]" for i in range(len(specs))])
     _reject_duplicate_labels(labels, kind, "name")
     return [s.model_copy(update={"label": label}) for s, label in zip(specs, labels)]
 
 
 def _disambiguated(ids: list[str], params: list[Mapping[str, Any]],
-                   names: list[str | None]) -> list[str]:
+                   names: list[str | None], paths: list[str]) -> list[str]:
     """Default label = id, with the params that differ appended when ids repeat
-    (``reward_flip[rate=0.05]``); an explicit name always wins."""
+    (``reward_flip[rate=0.05]``); an explicit name always wins. ``paths`` locate the entries
+    for :func:`_built_label`'s error."""
     labels = []
     for i, (cid, own) in enumerate(zip(ids, params)):
         if names[i]:
@@ -725,8 +732,27 @@ def _disambiguated(ids: list[str], params: list[Mapping[str, Any]],
             continue
         keys = sorted(k for k in own if any(p.get(k) != own[k] for p in peers))
         suffix = ",".join(f"{k}={_short(own[k])}" for k in keys)
-        labels.append(f"{cid}[{suffix}]" if suffix else cid)
+        labels.append(_built_label(cid, suffix, paths[i]) if suffix else cid)
     return labels
+
+
+def _built_label(base: str, suffix: str, path: str) -> str:
+    """``base[suffix]``, a label built from parameter values.
+
+    The label obeys the rule of a written name (:data:`LABEL_PATTERN`, at most
+    :data:`LABEL_MAX` characters): labels are written into the CSV, Markdown and HTML tables
+    and matched by ``--only`` and ``where``. ``base`` is a registered id or a checked name.
+
+    Raises:
+        ConfigError: at ``path.name`` when the built label breaks the rule: the entry needs a
+            name of its own.
+    """
+    label = f"{base}[{suffix}]"
+    if len(label) > LABEL_MAX or re.fullmatch(LABEL_PATTERN, f"[{suffix}]") is None:
+        raise ConfigError(f"{path}.name", None, f"{LABEL_ALLOWED} (set name: the label "
+                          "built from this entry's parameters breaks that rule)",
+                          given_repr=f"nothing (the built label would be {label!r})")
+    return label
 
 
 def _short(value: Any) -> str:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 
 from harness.errors import ConfigError
-from harness.suite import MAX_NESTING, SEEDS_ALLOWED, load_suite
+from harness.suite import LABEL_MAX, LABEL_PATTERN, MAX_NESTING, SEEDS_ALLOWED, load_suite
 
 BASE = """
 [suite]
@@ -124,3 +125,57 @@ def test_an_unknown_dict_key_is_named_with_the_keys_allowed(tmp_path: Path, text
     assert f": {where}: given unknown key " in message
     assert f"did you mean {suggestion!r}?" in message
     assert "[key]" not in message
+
+
+
+def _corridor(extra: str = "") -> str:
+    from conftest import TINY_SUITE
+
+    return TINY_SUITE + extra
+
+
+def _env(params: str, extra: str = "") -> str:
+    return f"""
+[[env]]
+id = "fake/faulty"
+split = "iid"
+train_levels = 2
+test_levels = 2
+params = {{ {params} }}
+{extra}"""
+
+
+def test_labels_built_from_parameter_values_follow_the_label_rule(tmp_path: Path) -> None:
+    path = tmp_path / "suite.toml"
+    path.write_text(_corridor(_env("min_length = 3") + _env("min_length = 4")))
+    labels = [e.label for e in load_suite(path).envs]
+    assert labels[1:] == ["fake/faulty[min_length=3]", "fake/faulty[min_length=4]"]
+    assert all(re.fullmatch(LABEL_PATTERN, label.split("/")[-1]) for label in labels)
+
+
+@pytest.mark.parametrize("value", ["=cmd|' /C calc'!A0", "a\\nb", "<b>x</b>", "a:b"])
+def test_a_label_built_from_a_value_outside_the_rule_asks_for_a_name(tmp_path: Path,
+                                                                     value: str) -> None:
+    message = _error(tmp_path, _corridor(_env('tally_dir = "t"') + _env(f'tally_dir = "{value}"')))
+    assert ": env[2].name: given nothing (the built label would be " in message
+    assert "fake/faulty[tally_dir=" in message
+    assert f"allowed: a name of 1 to {LABEL_MAX} characters" in message
+    path = tmp_path / "named.toml"
+    path.write_text(_corridor(_env('tally_dir = "t"') + _env(f'tally_dir = "{value}"',
+                                                           'name = "faulty-b"')))
+    assert [e.label for e in load_suite(path).envs][1:] == ["fake/faulty[tally_dir=t]",
+                                                          "faulty-b"]
+
+
+def test_a_built_label_longer_than_the_rule_asks_for_a_name(tmp_path: Path) -> None:
+    long = "t" * (LABEL_MAX - len("fake/faulty[tally_dir=]") + 1)
+    message = _error(tmp_path, _corridor(_env('tally_dir = "t"') + _env(f'tally_dir = "{long}"')))
+    assert ": env[2].name: given nothing (the built label would be " in message
+    assert f"1 to {LABEL_MAX} characters" in message
+
+
+def test_a_sweep_label_longer_than_the_rule_asks_for_a_shorter_name(tmp_path: Path) -> None:
+    name = "n" * (LABEL_MAX - 4)
+    message = _error(tmp_path, _corridor().replace(
+        "train_levels = 2", f"train_levels = [1, 2]\nname = \"{name}\""))
+    assert ": env[0].name: given nothing (the built label would be " in message
