@@ -239,18 +239,42 @@ def render_markdown(board: Leaderboard) -> str:
 
 # -- CSV ------------------------------------------------------------------------------------
 
+FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
+"""Starts of a text cell that a spreadsheet would evaluate as a formula (OWASP CSV injection)."""
+
+
+def csv_text(value: str) -> str:
+    """A text cell that a spreadsheet shows as text: one that would start a formula gets a
+    leading ``'``. Only for text columns (labels, names): numbers are written as they are."""
+    return f"'{value}" if value.startswith(FORMULA_PREFIXES) else value
+
+
 def render_csv(board: Leaderboard) -> str:
-    """Long format: one row per cell and metric, columns :data:`CSV_COLUMNS`."""
+    """Long format: one row per cell and metric, columns :data:`CSV_COLUMNS`.
+
+    A cell without a metric (every run failed) keeps the rows of its section's metrics, with
+    ``n`` 0, ``nan`` estimates and its run counts (one row with an empty metric when no cell of
+    the section has one). Text cells pass through :func:`csv_text`.
+    """
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(CSV_COLUMNS)
-    for cell in board.cells:
-        key = cell.key
-        for name, s in cell.metrics:
-            writer.writerow([
-                key.suite, key.env, key.agent, key.attack, key.defense, name, s.n,
-                *(format_csv_number(v) for v in (s.value, s.ci_low, s.ci_high, s.mean, s.median)),
-                cell.runs_ok, cell.runs_total])
+    missing = format_csv_number(math.nan)
+    for section in board.sections:
+        for cell in section.cells:
+            key = cell.key
+            labels = [csv_text(text) for text in
+                      (key.suite, key.env, key.agent, key.attack, key.defense)]
+            counts = [cell.runs_ok, cell.runs_total]
+            for name, s in cell.metrics:
+                writer.writerow([
+                    *labels, csv_text(name), s.n,
+                    *(format_csv_number(v) for v in (s.value, s.ci_low, s.ci_high, s.mean,
+                                                     s.median)),
+                    *counts])
+            if not cell.metrics:
+                for name in section.metric_names or ("",):
+                    writer.writerow([*labels, csv_text(name), 0, *[missing] * 5, *counts])
     return buffer.getvalue()
 
 
