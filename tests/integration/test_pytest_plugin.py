@@ -274,7 +274,7 @@ def test_the_gate_suite_is_decided_against_the_committed_baseline(pytester: pyte
     ("margin = 1.0", "margin = -1.0", "expect[0].margin"),
     ("margin = 1.0", 'margin = 1.0\ndirection = "up"', "expect[0].direction"),
     ("margin = 1.0", "margin = 1.0\nalpha = 0.9", "expect[0].alpha"),
-    ("[budget.tiers.smoke]", "[budget.tiers.huge]", "budget.tiers.huge.[key]"),
+    ("[budget.tiers.smoke]", "[budget.tiers.huge]", "budget.tiers.huge"),
     ("frames = 300", "frames = 300\nseeds = 2", "budget.tiers.smoke.seeds"),
 ])
 def test_gate_and_tier_fields_are_validated(old: str, new: str, path: str,
