@@ -15,11 +15,14 @@ A baseline file (JSON, keys sorted, so the same runs always give the same bytes)
      "suites": {"<suite name>": {
         "suite": "<name>", "suite_hash": "<Suite.suite_hash()>", "tier": "smoke",
         "versions": {"torch": "2.14.1", ...},           # harness.suite.package_versions()
+        "suite_data": {...},                            # Suite.hashed_data(), when written
         "cells": [{"env": ..., "agent": ..., "attack": "none", "defense": "none",
                    "metric": "return/test", "seeds": [0, 1], "values": [12.5, 13.0],
                    "run_ids": ["...", "..."]}, ...]}}}
 
 It holds the cells of every metric that one of the suite's expectations names.
+``suite_data`` lets a refused baseline name the suite keys that changed; files written
+before it was recorded lack it and are refused by hash alone.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from harness.gate import GateResult, gate_cell
-from harness.leaderboard.tables import CellKey, first_line
+from harness.leaderboard.tables import CellKey, first_line, natural_key
 from harness.stats import STATS, stratified_bootstrap_ci
 from harness.store import Store
 from harness.suite import ExpectEntry, RunSpec, Suite, Tier, package_versions
@@ -234,6 +237,7 @@ class SuiteBaseline:
     tier: str
     versions: Mapping[str, str | None]
     cells: tuple[BaselineCell, ...]
+    suite_data: Mapping[str, Any] | None = None
 
     def cell(self, cell: CellKey, metric: str) -> BaselineCell | None:
         """The stored values of ``metric`` of ``cell``, or None."""
@@ -246,7 +250,8 @@ class SuiteBaseline:
                 "cells": [{"env": c.env, "agent": c.agent, "attack": c.attack,
                            "defense": c.defense, "metric": c.metric, "seeds": list(c.seeds),
                            "values": list(c.values), "run_ids": list(c.run_ids)}
-                          for c in self.cells]}
+                          for c in self.cells],
+                **({"suite_data": self.suite_data} if self.suite_data is not None else {})}
 
 
 def build_baseline(suite: Suite, tier: Tier, runs: RunSet) -> SuiteBaseline:
@@ -271,7 +276,8 @@ def build_baseline(suite: Suite, tier: Tier, runs: RunSet) -> SuiteBaseline:
                 metric=metric, seeds=tuple(v.seed for v in mine),
                 values=tuple(v.value for v in mine), run_ids=tuple(v.run_id for v in mine)))
     return SuiteBaseline(suite=suite.name, suite_hash=suite.suite_hash(), tier=tier,
-                         versions=package_versions(), cells=tuple(cells))
+                         versions=package_versions(), cells=tuple(cells),
+                         suite_data=suite.hashed_data())
 
 
 def write_baselines(path: str | Path, baselines: Iterable[SuiteBaseline]) -> Path:
@@ -322,7 +328,7 @@ def load_baselines(path: str | Path) -> dict[str, SuiteBaseline]:
                 run_ids=tuple(str(r) for r in c["run_ids"])) for c in entry["cells"])
             out[name] = SuiteBaseline(suite=entry["suite"], suite_hash=entry["suite_hash"],
                                       tier=entry["tier"], versions=dict(entry["versions"]),
-                                      cells=cells)
+                                      cells=cells, suite_data=entry.get("suite_data"))
         except (KeyError, TypeError, ValueError) as exc:
             raise BaselineError(f"{file}: suites.{name}: given a malformed entry ({exc!r}); "
                                 "allowed suite, suite_hash, tier, versions and cells with env, "
@@ -365,10 +371,57 @@ def check_provenance(baseline: SuiteBaseline, suite: Suite, tier: Tier,
         stored[f"versions.{name}"] = baseline.versions.get(name)
     differing = [f"suites.{suite.name}.{key}: baseline has {stored[key]!r}, now {current[key]!r}"
                  for key in current if stored[key] != current[key]]
+    if stored["suite_hash"] != current["suite_hash"]:
+        if baseline.suite_data is None:
+            differing.append("(the baseline does not record the suite's keys, so which of "
+                             "them changed cannot be said)")
+        else:
+            changes = suite_changes(baseline.suite_data, suite.hashed_data())
+            shown = changes[:MAX_SUITE_CHANGES]
+            more = len(changes) - len(shown)
+            differing.append("the suite file changed at:" + "".join(
+                f"\n    {line}" for line in shown)
+                + (f"\n    ... and {more} more" if more else ""))
     if differing:
         raise BaselineError(
             f"{path}: refused, the baseline was made under different conditions:\n  "
             + "\n  ".join(differing) + f"\n{refresh_hint(suite, tier, path)}")
+
+
+MAX_SUITE_CHANGES = 20
+"""Changed suite keys a refused baseline lists (then a count of the rest)."""
+
+
+def suite_changes(before: Mapping[str, Any], after: Mapping[str, Any]) -> list[str]:
+    """``dotted.key: baseline has X, now Y`` for every leaf that differs between two
+    :meth:`Suite.hashed_data` dicts (``nothing`` for a key only one side has), in key order."""
+    old, new = _leaves(before), _leaves(after)
+    return [f"{key}: baseline has {_shown(old, key)}, now {_shown(new, key)}"
+            for key in sorted(set(old) | set(new), key=natural_key)
+            if old.get(key, _ABSENT) != new.get(key, _ABSENT)]
+
+
+_ABSENT = object()
+
+
+def _shown(leaves: Mapping[str, Any], key: str) -> str:
+    return repr(leaves[key]) if key in leaves else "nothing"
+
+
+def _leaves(data: Any, prefix: str = "") -> dict[str, Any]:
+    """``dotted.path -> value`` of the scalars in ``data`` (an empty table or list has none:
+    one side's ``{}`` against the other's ``{x = 1}`` is the one change ``x``)."""
+    if isinstance(data, Mapping):
+        out: dict[str, Any] = {}
+        for key, value in data.items():
+            out.update(_leaves(value, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    if isinstance(data, list):
+        out = {}
+        for i, value in enumerate(data):
+            out.update(_leaves(value, f"{prefix}[{i}]"))
+        return out
+    return {prefix: data}
 
 
 # -- the gate -----------------------------------------------------------------------------------

@@ -416,8 +416,8 @@ class Suite:
             eval_episodes=(override.eval_episodes if override.eval_episodes is not None
                            else episodes))
 
-    def suite_hash(self) -> str:
-        """Content hash of the validated suite (key order independent)."""
+    def hashed_data(self) -> dict[str, Any]:
+        """The validated suite as JSON data, as :meth:`suite_hash` hashes it."""
         data = self.model.model_dump(mode="json")
         for env in data["env"]:
             # keys added after baselines were first written hash only when set, so a suite
@@ -425,7 +425,11 @@ class Suite:
             for key, default in _LATER_ENV_KEYS.items():
                 if env.get(key) == default:
                     env.pop(key)
-        text = json.dumps(data, sort_keys=True)
+        return data
+
+    def suite_hash(self) -> str:
+        """Content hash of the validated suite (key order independent)."""
+        text = json.dumps(self.hashed_data(), sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
