@@ -3,7 +3,8 @@
 The pytest plugin and ``bellwether compare`` share everything here:
 
 - :func:`collect_runs` reads the stored runs of a suite's specs into a :class:`RunSet`;
-- :func:`check_expectation` evaluates one ``[[expect]]`` bound over the matching runs;
+- :func:`check_expectation` evaluates one ``[[expect]]`` bound over the matching runs, and
+  :func:`expectation_verdict` says whether it passed, failed or could not be checked;
 - :func:`build_baseline` / :func:`write_baselines` / :func:`load_baselines` make and read a
   baseline file, and :func:`check_provenance` refuses one made from another suite, tier or
   set of package versions;
@@ -206,6 +207,63 @@ def check_expectation(expect: ExpectEntry, runs: RunSet) -> ExpectationResult:
                              runs=tuple(values), not_ok=not_ok)
 
 
+def unavailable_reason(specs: Sequence[RunSpec], runs: RunSet,
+                       unavailable: Mapping[str, Sequence[str]],
+                       where: Mapping[str, str]) -> str | None:
+    """``not run: <reasons>`` when no run of ``runs`` matches ``where`` because the matching
+    specs were not run, their env family's extra being missing (``SuiteOutcome.unavailable``:
+    reason -> run ids); else None."""
+    if runs.matching(where):
+        return None
+    everything = RunSet(specs=tuple(specs), status={}, errors={}, metrics={})
+    wanted = {s.run_id for s in everything.matching(where)}
+    reasons = sorted(reason for reason, ids in unavailable.items() if wanted & set(ids))
+    return "not run: " + "; ".join(reasons) if reasons else None
+
+
+@dataclass(frozen=True)
+class ExpectationVerdict:
+    """An ``[[expect]]`` checked over a suite's runs, as the pytest item and the CLI report it.
+
+    Attributes:
+        index: the expectation's position in the suite (``expect[index]``).
+        result: the check, or None when it was skipped.
+        skipped: why it was not checked (its runs were not run), or None.
+    """
+
+    index: int
+    expect: ExpectEntry
+    result: ExpectationResult | None
+    skipped: str | None = None
+
+    @property
+    def outcome(self) -> str:
+        """``ok``, ``failed`` or ``skipped``."""
+        if self.result is None:
+            return "skipped"
+        return "ok" if self.result.passed else "failed"
+
+    def describe(self) -> str:
+        """The result's first line (statistic, CI, runs, bound) when it passed; the whole
+        report with every run when it failed; the reason when it was skipped."""
+        if self.result is None:
+            return f"{expectation_label(self.expect)}: skipped: {self.skipped}"
+        text = self.result.describe()
+        return text if not self.result.passed else text.splitlines()[0]
+
+
+def expectation_verdict(index: int, expect: ExpectEntry, specs: Sequence[RunSpec],
+                        runs: RunSet, unavailable: Mapping[str, Sequence[str]] | None = None
+                        ) -> ExpectationVerdict:
+    """Check ``expect`` on ``runs`` (the stored runs of ``specs``), skipped when its runs were
+    not run for a missing extra (:func:`unavailable_reason`)."""
+    reason = unavailable_reason(specs, runs, unavailable or {}, expect.where)
+    if reason is not None:
+        return ExpectationVerdict(index=index, expect=expect, result=None, skipped=reason)
+    return ExpectationVerdict(index=index, expect=expect,
+                              result=check_expectation(expect, runs))
+
+
 # -- baselines ----------------------------------------------------------------------------------
 
 
@@ -254,15 +312,19 @@ class SuiteBaseline:
                 **({"suite_data": self.suite_data} if self.suite_data is not None else {})}
 
 
-def build_baseline(suite: Suite, tier: Tier, runs: RunSet) -> SuiteBaseline:
+def build_baseline(suite: Suite, tier: Tier, runs: RunSet, *,
+                   force: bool = False) -> SuiteBaseline:
     """The baseline of ``runs`` for every metric an expectation of ``suite`` names.
+
+    Args:
+        force: make it from the ok runs even when others are missing, failed or diverged.
 
     Raises:
         BaselineError: some run of the suite is missing, failed or diverged (a baseline is
-            made from complete suites only).
+            made from complete suites only, unless ``force``).
     """
     not_ok = runs.not_ok({})
-    if not_ok:
+    if not_ok and not force:
         raise BaselineError(f"suite {suite.name!r}: cannot save a baseline while runs are not "
                             "ok:\n  " + "\n  ".join(not_ok))
     metrics = sorted({e.metric for e in suite.expectations})

@@ -1,8 +1,9 @@
 """The ``bellwether`` command: run | validate | leaderboard | compare | list.
 
-Exit codes: 0 every run ok, 1 some run failed or diverged (or the store or leaderboard could
-not be written after runs finished), 2 a config or usage error (and then nothing is written),
-130 interrupted by Ctrl-C (the runs that finished are stored; the same command runs the rest).
+Exit codes: 0 every run ok, 1 some run failed or diverged, an ``[[expect]]`` failed (``run
+--check``, ``compare``), or the store or leaderboard could not be written after runs finished;
+2 a config or usage error (and then nothing is written); 130 interrupted by Ctrl-C (the runs
+that finished are stored; the same command runs the rest).
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ from typing import TYPE_CHECKING, Any
 from rich.console import Console
 
 if TYPE_CHECKING:
+    from harness.baseline import ExpectationVerdict
     from harness.leaderboard import Leaderboard
+    from harness.runner import SuiteOutcome
     from harness.store import Store
-    from harness.suite import RunSpec
+    from harness.suite import RunSpec, Suite
 
 EXIT_OK, EXIT_RUN_FAILED, EXIT_CONFIG = 0, 1, 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
@@ -50,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-leaderboard", action="store_true",
                      help="do not rebuild <results>/leaderboard after the runs")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--check", action="store_true",
+                     help="exit 1 when an [[expect]] of the suite fails (each one's verdict "
+                          "is printed either way)")
     run.add_argument("--only", action="append", default=[], metavar="KEY=VALUE",
                      help="run only the suite's runs whose env, agent, attack or defense label "
                           "or seed is VALUE (repeatable: values of one key are alternatives, "
@@ -91,7 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
                          help="budget tier (default: full)")
     _add_execution_options(compare)
     compare.add_argument("--save", action="store_true",
-                         help="write the runs as the baseline instead of comparing")
+                         help="write the runs as the baseline instead of comparing; refused "
+                              "while a run is not ok or an [[expect]] fails")
+    compare.add_argument("--force", action="store_true",
+                         help="with --save: write the baseline from the ok runs even so")
 
     sub.add_parser("list", help="list every registered component with its parameters")
     return parser
@@ -344,10 +353,43 @@ def _cmd_run(args: argparse.Namespace, out: Console, err: Console) -> int:
             err.print(f"error: {exc}", markup=False)
             return EXIT_RUN_FAILED
         out.print(f"{suite.name}: {outcome.summary()}; store: {store.path}", markup=False)
+        missed = _print_verdicts(
+            _expectation_verdicts(suite, specs, outcome, store, selected=bool(args.only)), out)
         if not args.no_leaderboard and not _write_leaderboard(
                 store, args.results / "leaderboard", out, err):
             return EXIT_RUN_FAILED
-    return EXIT_RUN_FAILED if outcome.failed else EXIT_OK
+    return EXIT_RUN_FAILED if outcome.failed or (args.check and missed) else EXIT_OK
+
+
+def _expectation_verdicts(suite: Suite, specs: list[RunSpec], outcome: SuiteOutcome,
+                          store: Store, selected: bool = False) -> list[ExpectationVerdict]:
+    """The verdict of each ``[[expect]]`` over the stored runs of ``specs``, as the pytest
+    plugin's items give it (``harness.baseline.expectation_verdict``). ``selected``: ``specs``
+    are a selection (``--only``), and an expectation none of them matches is skipped."""
+    from harness.baseline import ExpectationVerdict, RunSet, collect_runs, expectation_verdict
+
+    missing = {run_id for ids in outcome.unavailable.values() for run_id in ids}
+    runs = collect_runs([s for s in specs if s.run_id not in missing], store)
+    chosen = RunSet(specs=tuple(specs), status={}, errors={}, metrics={})
+    verdicts = []
+    for i, expect in enumerate(suite.expectations):
+        if selected and not chosen.matching(expect.where):
+            verdicts.append(ExpectationVerdict(index=i, expect=expect, result=None,
+                                               skipped="no run selected by --only matches"))
+        else:
+            verdicts.append(expectation_verdict(i, expect, specs, runs, outcome.unavailable))
+    return verdicts
+
+
+def _print_verdicts(verdicts: list[ExpectationVerdict], out: Console) -> int:
+    """Print each verdict and their counts (nothing without expectations); the failed count."""
+    if not verdicts:
+        return 0
+    for verdict in verdicts:
+        out.print(f"expect[{verdict.index}] {verdict.describe()}", markup=False)
+    counts = {k: sum(v.outcome == k for v in verdicts) for k in ("ok", "failed", "skipped")}
+    out.print("expect: " + ", ".join(f"{n} {k}" for k, n in counts.items()), markup=False)
+    return counts["failed"]
 
 
 def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> int:
@@ -434,8 +476,10 @@ def _write_leaderboard(store, out_dir: Path, out: Console,  # noqa: ANN001
 
 
 def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
-    """Exit 0: no cell regressed (underpowered cells are listed); 1: a cell regressed or a run
-    failed; 2: config error or a refused baseline (nothing compared); 130: interrupted."""
+    """Exit 0: no cell regressed and every ``[[expect]]`` holds (underpowered cells are
+    listed); 1: a cell regressed, an expectation failed, a run failed, or ``--save`` refused
+    (runs not ok or an expectation failed, without ``--force``); 2: config error or a refused
+    baseline (nothing compared); 130: interrupted."""
     from harness.baseline import (
         BaselineError,
         build_baseline,
@@ -451,6 +495,9 @@ def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
 
     try:
         options = _execution_options(args)
+        if args.force and not args.save:
+            raise _OptionError("--force: given without --save; allowed: with --save (it "
+                               "writes a baseline that --save would refuse)")
     except _OptionError as exc:
         err.print(f"error: {exc}", markup=False)
         return EXIT_CONFIG
@@ -474,12 +521,27 @@ def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
             out.print(f"{suite.name}: interrupted: {stop.outcome.summary()}", markup=False)
             return EXIT_INTERRUPTED
         runs = collect_runs(specs, store)
+        verdicts = _expectation_verdicts(suite, specs, outcome, store)
     out.print(f"{suite.name} (tier {args.tier}): {outcome.summary()}", markup=False)
+    missed = _print_verdicts(verdicts, out)
     try:
         if baseline is None:
-            path = write_baselines(args.baseline, [build_baseline(suite, args.tier, runs)])
+            not_ok = runs.not_ok({})
+            if (not_ok or missed) and not args.force:
+                failed = [f"expect[{v.index}]" for v in verdicts if v.outcome == "failed"]
+                reasons = ([f"{len(not_ok)} of {len(specs)} runs not ok"] if not_ok else []) + (
+                    [f"a failed {', '.join(failed)}"] if failed else [])
+                err.print(f"error: {args.baseline}: baseline not written: given "
+                          f"{' and '.join(reasons)}; allowed: a baseline from a suite whose "
+                          "runs are all ok and whose expectations hold (--force writes it "
+                          "from the ok runs anyway)", markup=False)
+                for line in not_ok:
+                    err.print(f"  {line}", markup=False)
+                return EXIT_RUN_FAILED
+            path = write_baselines(args.baseline,
+                                   [build_baseline(suite, args.tier, runs, force=args.force)])
             out.print(f"baseline written: {path}", markup=False)
-            return EXIT_OK
+            return EXIT_RUN_FAILED if outcome.failed else EXIT_OK
         gates = gate_suite(suite, runs, baseline)
     except BaselineError as exc:
         err.print(f"error: {exc}", markup=False)
@@ -491,7 +553,7 @@ def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
     counts = {k: sum(g.outcome == k for g in gates)
               for k in ("ok", "regressed", "underpowered", "failed")}
     out.print("gate: " + ", ".join(f"{n} {k}" for k, n in counts.items()), markup=False)
-    return EXIT_RUN_FAILED if counts["regressed"] or counts["failed"] else EXIT_OK
+    return EXIT_RUN_FAILED if counts["regressed"] or counts["failed"] or missed else EXIT_OK
 
 
 def _cmd_list(args: argparse.Namespace, out: Console, err: Console) -> int:

@@ -271,17 +271,17 @@ class _BellwetherItem(pytest.Item):
     def skip_if_unavailable(self, where: dict[str, str]) -> None:
         """Skip, with the install command, an item whose matching runs all belong to env
         families whose extra is not installed (they were not run)."""
-        from harness.baseline import RunSet
+        from harness.baseline import unavailable_reason
 
-        entry = self.suite_state
-        if self.runs().matching(where) or entry.outcome is None:
-            return
-        everything = RunSet(specs=tuple(entry.specs), status={}, errors={}, metrics={})
-        wanted = {s.run_id for s in everything.matching(where)}
-        reasons = sorted(reason for reason, ids in entry.outcome.unavailable.items()
-                         if wanted & set(ids))
-        if reasons:
-            pytest.skip("not run: " + "; ".join(reasons))
+        reason = unavailable_reason(self.suite_state.specs, self.runs(), self.unavailable, where)
+        if reason is not None:
+            pytest.skip(reason)
+
+    @property
+    def unavailable(self) -> dict[str, list[str]]:
+        """``SuiteOutcome.unavailable`` of the suite's run (empty before it ran)."""
+        outcome = self.suite_state.outcome
+        return outcome.unavailable if outcome is not None else {}
 
     def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException],
                      style: Any = None) -> str:
@@ -297,13 +297,15 @@ class ExpectationItem(_BellwetherItem):
     """One ``[[expect]]``: the statistic over the matching runs lies within its bounds."""
 
     def runtest(self) -> None:
-        from harness.baseline import check_expectation
+        from harness.baseline import expectation_verdict
 
-        expect = self.suite_state.suite.expectations[self.index]
-        self.skip_if_unavailable(dict(expect.where))
-        result = check_expectation(expect, self.runs())
-        if not result.passed:
-            raise BellwetherFailure(result.describe())
+        entry = self.suite_state
+        verdict = expectation_verdict(self.index, entry.suite.expectations[self.index],
+                                      entry.specs, self.runs(), self.unavailable)
+        if verdict.outcome == "skipped":
+            pytest.skip(verdict.skipped)
+        if verdict.outcome == "failed":
+            raise BellwetherFailure(verdict.describe())
 
 
 class GateItem(_BellwetherItem):
