@@ -19,6 +19,7 @@ from typing import Any, Generic, TypeVar
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from harness.errors import ConfigError
+from harness.validation import config_error_from_validation
 
 T = TypeVar("T")
 
@@ -116,64 +117,3 @@ def all_registries() -> dict[str, Registry[Any]]:
         "env": ENVS, "agent": AGENTS, "critic": CRITICS, "regularizer": REGULARIZERS,
         "attack": ATTACKS, "detector": DETECTORS,
     }
-
-
-def config_error_from_validation(exc: ValidationError, model: type[BaseModel]) -> ConfigError:
-    """Turn the first pydantic error into a located ConfigError with what is allowed."""
-    err = exc.errors()[0]
-    loc = [p for p in err["loc"]]
-    path = _dotted(loc)
-    given = err.get("input")
-    kind = err["type"]
-    if kind == "extra_forbidden":
-        owner = _model_at(model, loc[:-1])
-        allowed = sorted(owner.model_fields) if owner is not None else []
-        return ConfigError(_dotted(loc), None, allowed, given_repr=f"unknown key {loc[-1]!r}") \
-            ._with_suggestion(_suggest(str(loc[-1]), allowed))
-    if kind == "missing":
-        return ConfigError(path, None, "this key is required")
-    return ConfigError(path, given, err["msg"].replace("Input should be", "a value that is")
-                       .replace("Value error, ", ""))
-
-
-def _suggest(given: str, allowed: list[str]) -> str | None:
-    from harness.errors import did_you_mean
-
-    return did_you_mean(given, allowed)
-
-
-def _dotted(loc: list[Any]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += f".{part}" if out else str(part)
-    return out
-
-
-def _model_at(model: type[BaseModel], loc: list[Any]) -> type[BaseModel] | None:
-    """Follow ``loc`` through nested model fields; None when it leaves the models."""
-    import typing
-
-    current: Any = model
-    for part in loc:
-        if isinstance(part, int):
-            continue
-        if not (isinstance(current, type) and issubclass(current, BaseModel)):
-            return None
-        field = current.model_fields.get(str(part))
-        if field is None:
-            return None
-        current = _innermost_model(field.annotation, typing)
-    return current if isinstance(current, type) and issubclass(current, BaseModel) else None
-
-
-def _innermost_model(annotation: Any, typing: Any) -> Any:
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return annotation
-    for arg in typing.get_args(annotation):
-        found = _innermost_model(arg, typing)
-        if found is not None:
-            return found
-    return None

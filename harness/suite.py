@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -18,7 +19,15 @@ from importlib import metadata
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    field_validator,
+    model_validator,
+)
 
 from harness.errors import ConfigError
 from harness.metrics.names import is_known_metric
@@ -40,7 +49,14 @@ class _Strict(BaseModel):
                               use_attribute_docstrings=True)
 
 
-Label = Annotated[str, Field(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_.+\-\[\]=,@ ]+$")]
+LABEL_PATTERN = r"^[A-Za-z0-9_.+\-\[\]=,@ ]+$"
+LABEL_MAX = 80
+LABEL_ALLOWED = (f"a name of 1 to {LABEL_MAX} characters: letters, digits, spaces and "
+                 "_ . + - [ ] = , @")
+Label = Annotated[str, Field(min_length=1, max_length=LABEL_MAX, pattern=LABEL_PATTERN)]
+
+
+SEEDS_ALLOWED = "an integer from 1 to 1000, or a list of distinct non-negative integers"
 
 
 class SuiteSection(_Strict):
@@ -53,12 +69,17 @@ class SuiteSection(_Strict):
     description: str = ""
     """Free text shown with the suite."""
 
-    @field_validator("seeds")
+    @field_validator("seeds", mode="wrap")
     @classmethod
-    def _unique_seeds(cls, seeds: list[int] | int) -> list[int] | int:
-        if isinstance(seeds, list) and (not seeds or len(set(seeds)) != len(seeds)):
-            raise ValueError("a non-empty list of distinct seeds, or a count n >= 1")
-        return seeds
+    def _seeds(cls, seeds: Any, handler: ValidatorFunctionWrapHandler) -> list[int] | int:
+        # One sentence for the whole union instead of one error per member of it.
+        try:
+            checked = handler(seeds)
+        except ValidationError:
+            raise ValueError(SEEDS_ALLOWED) from None
+        if isinstance(checked, list) and (not checked or len(set(checked)) != len(checked)):
+            raise ValueError(SEEDS_ALLOWED)
+        return checked
 
     @property
     def seed_list(self) -> list[int]:
@@ -445,8 +466,8 @@ class Suite:
             eval_episodes=(override.eval_episodes if override.eval_episodes is not None
                            else episodes))
 
-    def suite_hash(self) -> str:
-        """Content hash of the validated suite (key order independent)."""
+    def hashed_data(self) -> dict[str, Any]:
+        """The validated suite as JSON data, as :meth:`suite_hash` hashes it."""
         data = self.model.model_dump(mode="json")
         for env in data["env"]:
             # the narrowing keys hash only when set, so a suite that does not use them has
@@ -454,7 +475,11 @@ class Suite:
             for key, default in _LATER_ENV_KEYS.items():
                 if env.get(key) == default:
                     env.pop(key)
-        text = json.dumps(data, sort_keys=True)
+        return data
+
+    def suite_hash(self) -> str:
+        """Content hash of the validated suite (key order independent)."""
+        text = json.dumps(self.hashed_data(), sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -469,19 +494,59 @@ def load_suite(path: str | Path) -> Suite:
     """
     file = Path(path)
     try:
-        text = file.read_text(encoding="utf-8")
+        raw = file.read_bytes()
     except OSError as exc:
         raise ConfigError("", str(file), "a readable suite file",
                           given_repr=f"{file} ({exc.strerror})", file=file) from None
+    try:
+        # utf-8-sig: a byte order mark, as some Windows editors write, is not part of the TOML
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        column = exc.start - (raw.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise ConfigError("", None, "a UTF-8 text file (TOML)",
+                          given_repr=f"bytes that are not UTF-8 (byte 0x{raw[exc.start]:02x} "
+                                     f"at line {line}, column {column})", file=file) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("", None, "valid TOML", given_repr=f"malformed TOML ({exc})",
                           file=file) from None
+    except RecursionError:
+        raise ConfigError("", None, NESTING_ALLOWED, given_repr="values nested too deeply to "
+                          "parse", file=file) from None
     try:
+        _check_nesting(data)
         return _validate(data, file)
     except ConfigError as exc:
         raise exc.in_file(file) from None
+
+
+MAX_NESTING = 32
+"""Deepest nesting of tables and arrays a suite may use (suites need a handful of levels;
+deeper values would exhaust the recursion of validation and hashing)."""
+NESTING_ALLOWED = f"tables and arrays nested at most {MAX_NESTING} deep"
+
+
+def _check_nesting(data: Mapping[str, Any]) -> None:
+    """Refuse values nested deeper than :data:`MAX_NESTING` (walked without recursion).
+
+    Raises:
+        ConfigError: at the dotted path of the first value that is one level too deep.
+    """
+    pending: list[tuple[Any, str, int]] = [(data, "", 0)]
+    while pending:
+        value, path, depth = pending.pop()
+        if isinstance(value, dict):
+            children = [(v, f"{path}.{k}" if path else str(k)) for k, v in value.items()]
+        elif isinstance(value, list):
+            children = [(v, f"{path}[{i}]") for i, v in enumerate(value)]
+        else:
+            continue
+        if depth == MAX_NESTING and children:
+            raise ConfigError(path, None, NESTING_ALLOWED,
+                              given_repr=f"values nested more than {MAX_NESTING} deep")
+        pending.extend((child, where, depth + 1) for child, where in children)
 
 
 def _validate(data: Mapping[str, Any], file: Path) -> Suite:
@@ -493,7 +558,7 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
     from attacks import ATTACKS
 
     entries = [(i, spec) for i, e in enumerate(model.env) for spec in _resolve_env(e, f"env[{i}]")]
-    envs = _relabel_envs([spec for _, spec in entries])
+    envs = _relabel_envs([spec for _, spec in entries], [f"env[{i}]" for i, _ in entries])
     agents = [_resolve_agent(a, f"agent[{i}]") for i, a in enumerate(model.agent)]
     _reject_duplicate_labels([a.label for a in agents], "agent", "name")
     rules = _env_rules(model, [i for i, _ in entries], envs, [a.label for a in agents])
@@ -573,7 +638,7 @@ def _resolve_env(env: EnvEntry, path: str) -> list[EnvSpec]:
             raise exc.under(path) from None
         label = env.name or env.id
         if sweep and env.name:
-            label = f"{env.name}[train_levels={train_levels}]"
+            label = _built_label(env.name, f"train_levels={train_levels}", path)
         specs.append(EnvSpec(id=env.id, label=label, split=env.split, train_levels=train_levels,
                              test_levels=env.test_levels, level_seed=env.level_seed,
                              params=config.model_dump(mode="json")))
@@ -698,23 +763,25 @@ def _env_label_fields(env: EnvSpec) -> dict[str, Any]:
             "level_seed": env.level_seed, **env.params}
 
 
-def _relabel_envs(envs: list[EnvSpec]) -> list[EnvSpec]:
+def _relabel_envs(envs: list[EnvSpec], paths: list[str]) -> list[EnvSpec]:
     labels = _disambiguated([e.id for e in envs], [_env_label_fields(e) for e in envs],
-                            [e.label if e.label != e.id else None for e in envs])
+                            [e.label if e.label != e.id else None for e in envs], paths)
     _reject_duplicate_labels(labels, "env", "name")
     return [e.model_copy(update={"label": label}) for e, label in zip(envs, labels)]
 
 
 def _relabel(specs: list[ComponentSpec], names: list[str | None], kind: str) -> list[ComponentSpec]:
-    labels = _disambiguated([s.id for s in specs], [s.params for s in specs], names)
+    labels = _disambiguated([s.id for s in specs], [s.params for s in specs], names,
+                            [f"{kind}[{i}]" for i in range(len(specs))])
     _reject_duplicate_labels(labels, kind, "name")
     return [s.model_copy(update={"label": label}) for s, label in zip(specs, labels)]
 
 
 def _disambiguated(ids: list[str], params: list[Mapping[str, Any]],
-                   names: list[str | None]) -> list[str]:
+                   names: list[str | None], paths: list[str]) -> list[str]:
     """Default label = id, with the params that differ appended when ids repeat
-    (``reward_flip[rate=0.05]``); an explicit name always wins."""
+    (``reward_flip[rate=0.05]``); an explicit name always wins. ``paths`` locate the entries
+    for :func:`_built_label`'s error."""
     labels = []
     for i, (cid, own) in enumerate(zip(ids, params)):
         if names[i]:
@@ -726,8 +793,27 @@ def _disambiguated(ids: list[str], params: list[Mapping[str, Any]],
             continue
         keys = sorted(k for k in own if any(p.get(k) != own[k] for p in peers))
         suffix = ",".join(f"{k}={_short(own[k])}" for k in keys)
-        labels.append(f"{cid}[{suffix}]" if suffix else cid)
+        labels.append(_built_label(cid, suffix, paths[i]) if suffix else cid)
     return labels
+
+
+def _built_label(base: str, suffix: str, path: str) -> str:
+    """``base[suffix]``, a label built from parameter values.
+
+    The label obeys the rule of a written name (:data:`LABEL_PATTERN`, at most
+    :data:`LABEL_MAX` characters): labels are written into the CSV, Markdown and HTML tables
+    and matched by ``--only`` and ``where``. ``base`` is a registered id or a checked name.
+
+    Raises:
+        ConfigError: at ``path.name`` when the built label breaks the rule: the entry needs a
+            name of its own.
+    """
+    label = f"{base}[{suffix}]"
+    if len(label) > LABEL_MAX or re.fullmatch(LABEL_PATTERN, f"[{suffix}]") is None:
+        raise ConfigError(f"{path}.name", None, f"{LABEL_ALLOWED} (set name: the label "
+                          "built from this entry's parameters breaks that rule)",
+                          given_repr=f"nothing (the built label would be {label!r})")
+    return label
 
 
 def _short(value: Any) -> str:
