@@ -12,18 +12,18 @@ envs are reset with the run's seed and stepped through those actions again
 (:class:`LoopState`), which reproduces their state exactly for any deterministic env. The last
 observation is stored too, and a replay that does not reach it is an error.
 
-:class:`Checkpointer` writes ``<dir>/<run_id>.pt`` atomically (a temporary file, then a
-rename) every ``every_frames`` frames at the end of a collection chunk, with the global RNGs
-(python, numpy, torch).
+:class:`Checkpointer` writes ``<dir>/<run_id>.pt`` atomically (a temporary file unique to
+the writing process, then a rename) every ``every_frames`` frames at the end of a collection
+chunk, with the global RNGs (python, numpy, torch).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import random
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,8 @@ from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.envs.transforms import MultiStepTransform
 from torchrl.objectives import HardUpdate, SoftUpdate
+
+from harness.atomic import write_atomically
 
 log = logging.getLogger(__name__)
 
@@ -292,9 +294,8 @@ class Checkpointer:
                    "frames": loop.frames, "agent": state_of(agent), "loop": loop.to_state(),
                    "rng": global_rng_state()}
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        partial = self.path.with_suffix(".pt.partial")
-        torch.save(payload, partial)
-        os.replace(partial, self.path)
+        # two processes may save one run's checkpoint (a run taken over from a late owner)
+        write_atomically(self.path, partial(torch.save, payload))
         log.info("checkpoint of %s at frame %d", self.run_id, loop.frames)
 
     def load(self, agent: Any) -> LoopState | None:

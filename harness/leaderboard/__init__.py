@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from harness.atomic import write_atomically
 from harness.leaderboard.detection import detection_rows, robustness_floors, roc_curves
 from harness.leaderboard.generalization import attention_maps, level_sweeps
 from harness.leaderboard.render import render_csv, render_html, render_markdown
@@ -72,8 +73,10 @@ def write_leaderboard(store: Store, out_dir: Path,
                (out_dir / CSV_FILENAME, render_csv(board)),
                (out_dir / HTML_FILENAME, render_html(board))]
     for path, content in outputs:
-        # newline="" keeps "\n" on every platform, so the bytes do not depend on the OS.
-        path.write_text(content, encoding="utf-8", newline="")
+        # newline="" keeps "\n" on every platform, so the bytes do not depend on the OS;
+        # atomically, as two suite runs sharing a results folder may both write the files
+        write_atomically(path, lambda partial, text=content: partial.write_text(
+            text, encoding="utf-8", newline=""))
     logger.info("wrote the leaderboard (%d cells, %d runs) to %s", len(board.cells),
                 board.runs_total, out_dir)
     return [path for path, _ in outputs]

@@ -35,12 +35,14 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from harness.atomic import write_atomically
 from harness.detectors.base import Detector
 from harness.detectors.online import DefenseRule, TransitionMonitor
 from harness.metrics.detection import (
@@ -150,10 +152,9 @@ def run_detection_metrics(spec: RunSpec, agent: Any, monitor: TransitionMonitor 
             arrays[roc_array_name(label)] = roc_points(values, poisoned).tolist()
     if scores_dir is not None:
         scores_dir.mkdir(parents=True, exist_ok=True)
-        torch.save({"scores": {k: torch.from_numpy(v) for k, v in scores.items()},
-                    "poison_flag": torch.from_numpy(poisoned),
-                    "online": online},
-                   scores_dir / f"{spec.run_id}.pt")
+        payload = {"scores": {k: torch.from_numpy(v) for k, v in scores.items()},
+                   "poison_flag": torch.from_numpy(poisoned), "online": online}
+        write_atomically(scores_dir / f"{spec.run_id}.pt", partial(torch.save, payload))
     return metrics, arrays
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ from torch import nn
 
 from attacks import ATTACKS, PoisonAttack
 from attacks.base import FLAG_KEY, hits_target
+from harness.atomic import write_atomically
 from harness.critics import build_q_network
 from harness.critics.matching import build_critic
 from harness.envs import Split
@@ -120,9 +122,9 @@ def run_security_metrics(spec: RunSpec, agent: Any, attack: PoisonAttack | None,
                 metrics["attack/asr"] = target_share(agent.q_values(triggered), target)
     if models_dir is not None and probe is not None:
         models_dir.mkdir(parents=True, exist_ok=True)
-        torch.save({"q_network": agent.qnet.state_dict(), "num_actions": agent.num_actions,
-                    "probe_observations": torch.as_tensor(probe)},
-                   models_dir / f"{spec.run_id}.pt")
+        payload = {"q_network": agent.qnet.state_dict(), "num_actions": agent.num_actions,
+                   "probe_observations": torch.as_tensor(probe)}
+        write_atomically(models_dir / f"{spec.run_id}.pt", partial(torch.save, payload))
     return metrics
 
 
