@@ -59,6 +59,13 @@ def build_parser() -> argparse.ArgumentParser:
                           "(ISO 8601, e.g. 2026-12-21T20:30; UTC without an offset), after a "
                           "fix; each new record replaces the old one when its run ends, so "
                           "the same command, run again, reruns only those still older")
+    run.add_argument("--wait", action="store_true",
+                     help="wait until another 'bellwether run' on the same --results has "
+                          "stored the runs it is running (it claimed them in the store), "
+                          "instead of leaving them to it (counted 'running elsewhere' in the "
+                          "summary); either way, a claim whose process died (on this host) or "
+                          "whose heartbeat is older than 2 minutes is taken over and its run "
+                          "resumes from its checkpoint")
 
     validate = sub.add_parser("validate", help="check a suite without running anything")
     validate.add_argument("suite", type=Path)
@@ -325,6 +332,8 @@ def _cmd_run(args: argparse.Namespace, out: Console, err: Console) -> int:
         return EXIT_CONFIG
     try:
         specs = _only(expand(suite), args.only)
+        if args.wait:
+            options["wait_for_others"] = True
         if args.rerun_before is not None:
             options["rerun_before"] = _moment(args.rerun_before, "--rerun-before")
     except _OptionError as exc:

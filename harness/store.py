@@ -1,14 +1,17 @@
 """SQLite results store (WAL), schema-versioned; see DESIGN.md "Store schema".
 
-Only the driver process writes. A run's rows are written in one transaction, so a killed
-suite never leaves half a run.
+Within one suite run only the driver process writes. A run's rows are written in one
+transaction, so a killed suite never leaves half a run. Several ``bellwether run``s may share
+one store: each claims a run in the ``claims`` table before it starts it
+(``harness.runner.claims``), and writers wait up to :data:`BUSY_TIMEOUT_S` for each other.
 """
 
 from __future__ import annotations
 
 import json
 import sqlite3
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +21,8 @@ from harness.record import RunRecord
 
 SCHEMA_VERSION = 1
 STORE_FILENAME = "bellwether.sqlite"
+BUSY_TIMEOUT_S = 60.0
+"""How long a write waits for another process's write transaction before it fails."""
 
 _SCHEMA = """
 create table if not exists meta (key text primary key, value text not null);
@@ -46,6 +51,36 @@ create table if not exists arrays (
 # ``arrays`` came after schema version 1 without changing what version 1 means: it is created
 # when missing, so older stores open unchanged and older readers ignore it.
 
+_CLAIMS_SCHEMA = """
+create table if not exists claims (
+    run_id text primary key, host text not null, pid integer not null, owner text not null,
+    started_at text not null, heartbeat_at text not null
+)
+"""
+# ``claims`` is schema version 1 too, and created by the first claim rather than on open, so
+# that opening a store to read it (``bellwether leaderboard``) leaves the file as it was.
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A process's hold on a run it is running (a row of ``claims``).
+
+    Attributes:
+        run_id: the run.
+        host: the claiming machine's host name.
+        pid: the claiming process on ``host``.
+        owner: a token unique to one suite run of that process.
+        started_at: when the run was claimed (ISO 8601, UTC).
+        heartbeat_at: when the owner last said it is alive (ISO 8601, UTC).
+    """
+
+    run_id: str
+    host: str
+    pid: int
+    owner: str
+    started_at: str
+    heartbeat_at: str
+
 
 class StoreError(RuntimeError):
     """The store cannot be opened or written (a newer schema version, a file that is not a
@@ -69,12 +104,12 @@ class Store:
 
     def __init__(self, path: str | Path, *, create: bool = True) -> None:
         self.path = Path(path)
-        if not self.path.exists() and not create:
+        if not self.path.is_file() and not create:
             raise StoreError(f"{self.path}: no results store here (run a suite first)")
         try:
             if create:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._con = sqlite3.connect(self.path, isolation_level=None)
+            self._con = sqlite3.connect(self.path, isolation_level=None, timeout=BUSY_TIMEOUT_S)
         except (OSError, sqlite3.Error) as exc:
             raise StoreError(f"{self.path}: cannot create or open the results store ({exc}); "
                              "check that its folder is a writable directory") from None
@@ -99,10 +134,13 @@ class Store:
     def in_results(cls, results_dir: str | Path, *, create: bool = True) -> Store:
         return cls(Path(results_dir) / STORE_FILENAME, create=create)
 
+    def _tables(self) -> set[str]:
+        return {row[0] for row in self._con.execute(
+            "select name from sqlite_master where type = 'table'")}
+
     def _check_existing(self) -> None:
         """Refuse a database that is not a store of a schema version this code reads."""
-        tables = {row[0] for row in self._con.execute(
-            "select name from sqlite_master where type = 'table'")}
+        tables = self._tables()
         if not tables:
             return  # a new (or empty) file
         row = None
@@ -187,6 +225,55 @@ class Store:
             self._con.executemany(
                 "insert or replace into metrics values (?,?,?)",
                 [(run_id, k, _finite_or_none(v)) for k, v in sorted(metrics.items())])
+
+    # -- claims (harness.runner.claims) ------------------------------------------------------
+
+    def take_claim(self, claim: Claim, may_take_over: Callable[[Claim], bool]
+                   ) -> tuple[bool, Claim | None]:
+        """Claim ``claim.run_id`` for ``claim.owner`` in one write transaction, unless another
+        owner holds it and ``may_take_over(its claim)`` is false.
+
+        Returns:
+            Whether the claim is now ``claim``'s, and the claim held before (None if none).
+        """
+        with self._transaction():
+            self._con.execute(_CLAIMS_SCHEMA)
+            row = self._con.execute("select * from claims where run_id = ?",
+                                    (claim.run_id,)).fetchone()
+            held = Claim(*row) if row is not None else None
+            if held is not None and held.owner != claim.owner and not may_take_over(held):
+                return False, held
+            self._con.execute("insert or replace into claims values (?,?,?,?,?,?)",
+                              (claim.run_id, claim.host, claim.pid, claim.owner,
+                               claim.started_at, claim.heartbeat_at))
+            return True, held
+
+    def refresh_claims(self, owner: str, heartbeat_at: str) -> list[str]:
+        """Set ``heartbeat_at`` of every claim ``owner`` holds; returns their run ids."""
+        with self._transaction():
+            self._con.execute(_CLAIMS_SCHEMA)
+            self._con.execute("update claims set heartbeat_at = ? where owner = ?",
+                              (heartbeat_at, owner))
+            return [row[0] for row in self._con.execute(
+                "select run_id from claims where owner = ? order by run_id", (owner,))]
+
+    def release_claims(self, owner: str, run_ids: Iterable[str] | None = None) -> int:
+        """Drop ``owner``'s claims on ``run_ids`` (all of its claims when None); claims that
+        another owner took over stay. Returns how many were dropped."""
+        if "claims" not in self._tables():
+            return 0
+        with self._transaction():
+            if run_ids is None:
+                return self._con.execute("delete from claims where owner = ?", (owner,)).rowcount
+            return sum(self._con.execute("delete from claims where owner = ? and run_id = ?",
+                                         (owner, run_id)).rowcount for run_id in run_ids)
+
+    def claims(self) -> list[Claim]:
+        """Every claim, sorted by run id ([] for a store that never had one)."""
+        if "claims" not in self._tables():
+            return []
+        return [Claim(*row) for row in self._con.execute(
+            "select * from claims order by run_id")]
 
     # -- reading -------------------------------------------------------------------------
 

@@ -16,6 +16,9 @@ arrives, so an interrupted or killed suite keeps every finished run and never ha
 
 A Ctrl-C (SIGINT) stops any of them: workers are killed, what finished is stored, and
 :class:`SuiteInterrupted` carries the partial :class:`SuiteOutcome` to the caller.
+
+Each run is claimed in the store before it is handed to a worker (``harness.runner.claims``),
+so several suite runs on one store run each run once.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ from harness.checkpoint import (
 from harness.errors import MissingExtraError
 from harness.record import RunRecord
 from harness.registry import ENVS, load_builtin_components
+from harness.runner.claims import ClaimQueue, RunClaims
 from harness.runner.detection import derive_detection_metrics
 from harness.runner.run import provenance, run_one
 from harness.runner.security import MODELS_DIRNAME, derive_security_metrics
@@ -89,6 +93,10 @@ class SuiteOutcome:
             their last checkpoint).
         unavailable: reason → run ids not run because their env family's packages are not
             installed (``LevelFamily.check_extra``); nothing of them is stored.
+        running_elsewhere: run ids left to another live process that had claimed them
+            (without ``wait_for_others``); that process stores them.
+        done_elsewhere: run id → stored status of the runs that another process finished
+            while this suite ran (they are not in ``records``).
     """
 
     skipped: list[str] = field(default_factory=list)
@@ -96,6 +104,8 @@ class SuiteOutcome:
     records: list[RunRecord] = field(default_factory=list)
     interrupted: list[str] = field(default_factory=list)
     unavailable: dict[str, list[str]] = field(default_factory=dict)
+    running_elsewhere: list[str] = field(default_factory=list)
+    done_elsewhere: dict[str, str] = field(default_factory=dict)
 
     @property
     def failed(self) -> list[RunRecord]:
@@ -124,10 +134,19 @@ class SuiteOutcome:
             parts.append(f"{len(self.skipped)} skipped (finished earlier)")
         for reason, run_ids in sorted(self.unavailable.items()):
             parts.append(f"{len(run_ids)} skipped ({reason})")
+        if self.done_elsewhere:
+            not_ok = Counter(s for s in self.done_elsewhere.values() if s != "ok")
+            detail = ", ".join(f"{n} {status}" for status, n in sorted(not_ok.items()))
+            parts.append(f"{len(self.done_elsewhere)} done elsewhere (by another process"
+                         + (f"; {detail})" if detail else ")"))
+        if self.running_elsewhere:
+            parts.append(f"{len(self.running_elsewhere)} running elsewhere (claimed by "
+                         "another process)")
         if self.interrupted:
             parts.append(f"{len(self.interrupted)} not run (interrupted)")
         total = (len(self.records) + len(self.skipped) + len(self.interrupted)
-                 + sum(len(ids) for ids in self.unavailable.values()))
+                 + sum(len(ids) for ids in self.unavailable.values())
+                 + len(self.done_elsewhere) + len(self.running_elsewhere))
         return f"{total} runs: " + (", ".join(parts) if parts else "nothing to do")
 
 
@@ -226,7 +245,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
               run_timeout_s: float | None = None, retries: int = DEFAULT_RETRIES,
               cpus_per_run: float = 1.0, address: str | None = None,
               checkpoint_every: int = DEFAULT_CHECKPOINT_FRAMES,
-              rerun_before: datetime | None = None) -> SuiteOutcome:
+              rerun_before: datetime | None = None,
+              wait_for_others: bool = False) -> SuiteOutcome:
     """Run every unfinished spec and write each record to ``store`` as it finishes.
 
     Specs whose env family needs an extra that is not installed are not run; the outcome
@@ -259,6 +279,9 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             when the new run ends (a failed new run replaces it too); until then the old
             record stays, so an interrupted rerun loses nothing, and the same call later
             reruns only the runs still older than the moment.
+        wait_for_others: wait for the runs that another process claimed
+            (``harness.runner.claims``) until it stores them or is gone (then take them over
+            and resume them from their checkpoints), instead of leaving them to it.
 
     Raises:
         ValueError: an unknown executor or an option it does not take.
@@ -278,6 +301,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
     unavailable = unavailable_specs(specs)
     missing = {run_id for ids in unavailable.values() for run_id in ids}
     specs = [s for s in specs if s.run_id not in missing]
+    # before planning: a run whose record changes after this was finished by another process
+    finished_before = store.finished_at_of(s.run_id for s in specs)
     todo, skipped, rerun = pending_specs(specs, store, rerun_before)
     outcome = SuiteOutcome(skipped=skipped, rerun=rerun, unavailable=unavailable)
     # absolute: Ray workers do not share the driver's working directory
@@ -286,12 +311,18 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
                                     checkpoint_every) if checkpoint_every > 0 else None)
     files = _RunFiles(models_dir, checkpoints)
     if todo:
-        with _ProgressDisplay(todo, console) as display:
+        with _ProgressDisplay(todo, console) as display, RunClaims(store) as claims:
+            queue = ClaimQueue(todo, claims, finished_before, wait=wait_for_others,
+                               settled=display.drop)
+            outcome.running_elsewhere = queue.running_elsewhere
+            outcome.done_elsewhere = queue.done_elsewhere
             try:
-                _run_todo(todo, _Driver(store, outcome, display, checkpoints), files, options)
+                _run_todo(queue, _Driver(store, outcome, display, checkpoints, claims), files,
+                          options)
             except KeyboardInterrupt:
-                finished = {r.run_id for r in outcome.records}
-                outcome.interrupted = [s.run_id for s in todo if s.run_id not in finished]
+                settled = ({r.run_id for r in outcome.records} | set(queue.done_elsewhere)
+                           | set(queue.running_elsewhere))
+                outcome.interrupted = [s.run_id for s in todo if s.run_id not in settled]
                 # the pairs that did finish get their cross-run metrics now, while the
                 # attacked runs' saved files are certainly here (a rerun derives the rest)
                 _derive(specs, store, models_dir)
@@ -340,44 +371,53 @@ class _RunFiles:
                        progress=progress)
 
 
-def _run_todo(todo: list[RunSpec], driver: _Driver, files: _RunFiles,
+def _run_todo(queue: ClaimQueue, driver: _Driver, files: _RunFiles,
               options: _Options) -> None:
     if options.executor == "ray":
         num_cpus = options.workers or default_workers()
         with ray_session(options.address, num_cpus=num_cpus, verbose=options.verbose):
-            _run_ray(todo, driver, files, options)
+            _run_ray(queue, driver, files, options)
         return
-    workers = min(options.workers or default_workers(), len(todo))
+    workers = min(options.workers or default_workers(), len(queue))
     # One worker and no timeout: no process is worth spawning (and monkeypatches apply).
     if options.executor == "serial" or (workers == 1 and options.run_timeout_s is None):
-        for spec in todo:
+        while queue:
+            spec = queue.popleft()
+            if spec is None:  # waiting for runs held elsewhere
+                time.sleep(_POLL_S)
+                continue
             progress = partial(driver.display.frames, spec.run_id)
             driver.finish(files.run(spec, progress))
         return
-    _run_pool(todo, driver, files, options, workers)
+    _run_pool(queue, driver, files, options, workers)
 
 
 class _Driver:
     """The driver's side of every executor: records in, store rows and progress out."""
 
     def __init__(self, store: Store, outcome: SuiteOutcome, display: _ProgressDisplay,
-                 checkpoints: CheckpointPolicy | None = None) -> None:
+                 checkpoints: CheckpointPolicy | None = None,
+                 claims: RunClaims | None = None) -> None:
         self.store = store
         self.outcome = outcome
         self.display = display
         self.checkpoints = checkpoints
+        self.claims = claims
 
     def finish(self, record: RunRecord) -> None:
         """Write ``record``; a Ctrl-C meanwhile waits until the store and the outcome agree.
 
         The checkpoint of a run stored ``ok`` is deleted after the write (a kill between the
         two leaves a checkpoint that nothing resumes: ok runs are skipped); a failed run
-        keeps its checkpoint, so its retry resumes from it."""
+        keeps its checkpoint, so its retry resumes from it. The run's claim is released
+        last, once its record and checkpoint are as they stay."""
         with _sigint_deferred():
             self.store.write_record(record)
             self.outcome.records.append(record)
         if record.status == "ok" and self.checkpoints is not None:
             self.checkpoints.path_for(record.run_id).unlink(missing_ok=True)
+        if self.claims is not None:
+            self.claims.release(record.run_id)
         self.display.done(record)
 
 
@@ -427,9 +467,9 @@ def _timeout_error(run_timeout_s: float, how: str) -> str:
 # -- process: supervised spawn-started workers -------------------------------------------------
 
 
-def _run_pool(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _Options,
+def _run_pool(queue: ClaimQueue, driver: _Driver, files: _RunFiles, options: _Options,
               workers: int) -> None:
-    """Feed ``todo`` to ``workers`` worker processes, one run at a time each.
+    """Feed ``queue``'s runs to ``workers`` worker processes, one run at a time each.
 
     Unlike a ``ProcessPoolExecutor`` (which breaks as a whole when one worker dies and cannot
     stop one task), each worker here is a process the driver can kill and replace.
@@ -437,7 +477,6 @@ def _run_pool(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _
     # torchrl switches the start method to spawn on import; say so explicitly, so the workers
     # behave the same whatever was imported first.
     context = multiprocessing.get_context("spawn")
-    queue = deque(todo)
     deaths: Counter[str] = Counter()
     start_failures = 0
     pool: list[_PoolWorker] = []
@@ -447,8 +486,11 @@ def _run_pool(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _
             while len(pool) < min(workers, busy + len(queue)):
                 pool.append(_PoolWorker(context, files, options.verbose))
             for worker in pool:
-                if worker.ready and worker.spec is None and queue:
-                    worker.assign(queue.popleft())
+                if worker.ready and worker.spec is None:
+                    spec = queue.popleft()
+                    if spec is None:
+                        break
+                    worker.assign(spec)
             multiprocessing.connection.wait(
                 [w.conn for w in pool] + [w.process.sentinel for w in pool], timeout=_POLL_S)
             for worker in list(pool):
@@ -471,7 +513,7 @@ def _run_pool(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _
                             log.warning("worker process died (%s) running %s; retrying",
                                         exit_text, spec.describe())
                             driver.display.frames(spec.run_id, 0)
-                            queue.appendleft(spec)
+                            queue.retry(spec)
                         else:
                             driver.finish(failed_record(spec, (
                                 f"worker lost: its process died ({exit_text}) on each of "
@@ -492,9 +534,9 @@ def _run_pool(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _
         worker.stop()
 
 
-def _fail_all(queue: deque[RunSpec], driver: _Driver, error: str) -> None:
-    while queue:
-        driver.finish(failed_record(queue.popleft(), error))
+def _fail_all(queue: ClaimQueue, driver: _Driver, error: str) -> None:
+    for spec in queue.pop_all():
+        driver.finish(failed_record(spec, error))
 
 
 class _PoolWorker:
@@ -679,9 +721,10 @@ def _lost_worker_errors(ray: Any) -> tuple[type[BaseException], ...]:
     return tuple(getattr(ray.exceptions, n) for n in names if hasattr(ray.exceptions, n))
 
 
-def _run_ray(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _Options) -> None:
-    """One Ray task per run attempt; a task whose worker died is submitted again (at most
-    ``retries`` times), so each attempt has its own timeout clock."""
+def _run_ray(queue: ClaimQueue, driver: _Driver, files: _RunFiles, options: _Options) -> None:
+    """One Ray task per run attempt, submitted as soon as its run is claimed; a task whose
+    worker died is submitted again (at most ``retries`` times), so each attempt has its own
+    timeout clock."""
     ray = _import_ray()
     lost_worker = _lost_worker_errors(ray)
     sink = ray.remote(num_cpus=0)(_ProgressSink).remote()
@@ -696,9 +739,13 @@ def _run_ray(todo: list[RunSpec], driver: _Driver, files: _RunFiles, options: _O
         attempt_of[ref] = (spec, attempt)
         return ref
 
-    pending = [submit(spec, 0) for spec in todo]
+    pending: list[Any] = []
     try:
-        while pending:
+        while pending or queue:
+            pending.extend(submit(spec, 0) for spec in queue.pop_all())
+            if not pending:  # waiting for runs held elsewhere
+                time.sleep(_POLL_S)
+                continue
             ready, pending = ray.wait(pending, num_returns=len(pending), timeout=_POLL_S)
             for ref in ready:
                 spec, attempt = attempt_of.pop(ref)
@@ -787,6 +834,16 @@ class _ProgressDisplay:
             return  # a late report of a finished run
         self._frames[run_id] = min(frames, self._budget.get(run_id, frames))
         self._refresh()
+
+    def drop(self, run_id: str) -> None:
+        """Leave out a run that another process runs or ran."""
+        if run_id in self._budget and run_id not in self._done:
+            del self._budget[run_id]
+            self._frames.pop(run_id, None)
+            self._runs_total -= 1
+            if self._progress is not None:
+                self._progress.update(self._task, total=sum(self._budget.values()))
+            self._refresh()
 
     def done(self, record: RunRecord) -> None:
         self._frames[record.run_id] = self._budget.get(record.run_id, 0)

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
 import time
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +27,7 @@ import torch
 from harness.checkpoint import CheckpointPolicy
 from harness.runner import run_one, run_suite
 from harness.runner.detection import SCORES_DIRNAME
-from harness.store import STORE_FILENAME, Store
+from harness.store import STORE_FILENAME, Claim, Store
 from harness.suite import RunSpec, expand, load_suite
 
 FRAMES = 1200
@@ -302,6 +305,36 @@ def test_the_suite_runner_resumes_and_deletes_the_checkpoint_of_a_stored_run(
     assert outcome.records[0].provenance["resumed_from_frame"] == 640
     assert "1 resumed from a checkpoint" in outcome.summary()
     assert not (results / "checkpoints" / f"{spec.run_id}.pt").exists()
+
+
+def _dead_pid() -> int:
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    return int(done.stdout)
+
+
+@pytest.mark.parametrize("owner", ["killed-here", "silent-elsewhere"])
+def test_a_run_whose_claim_owner_is_gone_is_taken_over_and_resumes_from_its_checkpoint(
+        owner: str, checkpointed: tuple[RunSpec, CheckpointPolicy], tmp_path: Path) -> None:
+    # the checkpoint and the claim a killed process left (same host, its pid gone), or one of a
+    # process on another machine whose heartbeat stopped long ago
+    spec, policy = checkpointed
+    results = tmp_path / "results"
+    (results / "checkpoints").mkdir(parents=True)
+    shutil.copy(policy.path_for(spec.run_id), results / "checkpoints" / f"{spec.run_id}.pt")
+    now = datetime.now(timezone.utc)
+    if owner == "killed-here":
+        claim = Claim(spec.run_id, socket.gethostname(), _dead_pid(), owner, now.isoformat(),
+                      now.isoformat())
+    else:
+        old = (now - timedelta(hours=1)).isoformat()
+        claim = Claim(spec.run_id, "another-machine", os.getpid(), owner, old, old)
+    with Store.in_results(results) as store:
+        assert store.take_claim(claim, lambda _: False)[0]
+        outcome = run_suite([spec], store, executor="serial", checkpoint_every=EVERY)
+        assert [r.status for r in outcome.records] == ["ok"]
+        assert outcome.records[0].provenance["resumed_from_frame"] == 640
+        assert store.claims() == []
 
 
 def test_a_negative_checkpoint_interval_is_refused(tmp_path: Path) -> None:
