@@ -59,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "(ISO 8601, e.g. 2026-12-21T20:30; UTC without an offset), after a "
                           "fix; each new record replaces the old one when its run ends, so "
                           "the same command, run again, reruns only those still older")
+    run.add_argument("--shard", type=str, default=None, metavar="I/N",
+                     help="run only shard I of N (1 <= I <= N) of the selected runs, for a CI "
+                          "matrix: a deterministic split by run id, the same in every "
+                          "process, that keeps an attacked or defended run with its clean "
+                          "run; combine the shards' results with 'bellwether merge'")
     run.add_argument("--wait", action="store_true",
                      help="wait until another 'bellwether run' on the same --results has "
                           "stored the runs it is running (it claimed them in the store), "
@@ -159,6 +164,21 @@ def _only(specs: list[RunSpec], filters: list[str]) -> list[RunSpec]:
                 raise _OptionError(f"--only: given {key}={value!r}; allowed: {key} = one of "
                                    f"{', '.join(known)}")
     return [s for s in specs if all(labels(s)[k] in v for k, v in wanted.items())]
+
+
+def _shard(specs: list[RunSpec], text: str) -> list[RunSpec]:
+    """The runs of ``--shard I/N`` among ``specs``.
+
+    Raises:
+        _OptionError: ``text`` is not ``I/N`` with 1 <= I <= N.
+    """
+    from harness.runner.shard import parse_shard, shard_specs
+
+    try:
+        index, count = parse_shard(text)
+    except ValueError as exc:
+        raise _OptionError(f"--shard: {exc}") from None
+    return shard_specs(specs, index, count)
 
 
 def _moment(text: str, option: str) -> datetime:
@@ -332,6 +352,8 @@ def _cmd_run(args: argparse.Namespace, out: Console, err: Console) -> int:
         return EXIT_CONFIG
     try:
         specs = _only(expand(suite), args.only)
+        if args.shard is not None:
+            specs = _shard(specs, args.shard)
         if args.wait:
             options["wait_for_others"] = True
         if args.rerun_before is not None:
