@@ -1,4 +1,4 @@
-"""The ``bellwether`` command: run | validate | leaderboard | compare | list.
+"""The ``bellwether`` command: run | validate | leaderboard | compare | merge | list.
 
 Exit codes: 0 every run ok, 1 some run failed or diverged (or the store or leaderboard could
 not be written after runs finished), 2 a config or usage error (and then nothing is written),
@@ -104,6 +104,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_execution_options(compare)
     compare.add_argument("--save", action="store_true",
                          help="write the runs as the baseline instead of comparing")
+
+    merge = sub.add_parser(
+        "merge", help="combine results stores (e.g. the shards of a CI matrix) into one",
+        description="Copy every run of the SRC stores into DEST (created when missing). Each "
+                    "run appears once; a run id whose record differs between two stores, or "
+                    "stores of different schema versions, are refused (exit 2) and nothing "
+                    "is written. Rebuild the leaderboard afterwards with 'bellwether "
+                    "leaderboard --results DEST'.")
+    merge.add_argument("dest", type=Path, metavar="DEST",
+                       help="results folder (or .sqlite store file) to merge into")
+    merge.add_argument("sources", type=Path, nargs="+", metavar="SRC",
+                       help="results folders (or .sqlite store files) to merge from")
 
     sub.add_parser("list", help="list every registered component with its parameters")
     return parser
@@ -301,7 +313,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Console(highlight=False, soft_wrap=True)
     err = Console(stderr=True, highlight=False, soft_wrap=True)
     handler = {"run": _cmd_run, "validate": _cmd_validate, "leaderboard": _cmd_leaderboard,
-               "compare": _cmd_compare, "list": _cmd_list}[args.command]
+               "compare": _cmd_compare, "merge": _cmd_merge, "list": _cmd_list}[args.command]
     try:
         return handler(args, out, err)
     except KeyboardInterrupt:  # outside the runs (those report their own summary)
@@ -523,6 +535,20 @@ def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
               for k in ("ok", "regressed", "underpowered", "failed")}
     out.print("gate: " + ", ".join(f"{n} {k}" for k, n in counts.items()), markup=False)
     return EXIT_RUN_FAILED if counts["regressed"] or counts["failed"] else EXIT_OK
+
+
+def _cmd_merge(args: argparse.Namespace, out: Console, err: Console) -> int:
+    """Exit 0: merged; 2: refused (nothing written)."""
+    from harness.merge import MergeError, merge_stores
+
+    try:
+        result = merge_stores(args.dest, args.sources)
+    except MergeError as exc:
+        err.print(f"error: merge: {exc}", markup=False)
+        return EXIT_CONFIG
+    out.print(f"merged {len(args.sources)} stores into {result.dest}: {len(result.added)} "
+              f"runs added, {len(result.already)} held already", markup=False)
+    return EXIT_OK
 
 
 def _cmd_list(args: argparse.Namespace, out: Console, err: Console) -> int:

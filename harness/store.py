@@ -60,6 +60,10 @@ create table if not exists claims (
 # ``claims`` is schema version 1 too, and created by the first claim rather than on open, so
 # that opening a store to read it (``bellwether leaderboard``) leaves the file as it was.
 
+RUN_TABLES = {"metrics": 1, "curves": 2, "arrays": 1}
+"""The tables that hold a run's rows besides ``runs`` → how many columns after ``run_id``
+name a row (``name``; ``step, name``; ``name``)."""
+
 
 @dataclass(frozen=True)
 class Claim:
@@ -82,6 +86,53 @@ class Claim:
     heartbeat_at: str
 
 
+@dataclass(frozen=True)
+class StoredRun:
+    """One run's rows exactly as the store holds them, for copying between stores.
+
+    ``run`` is the ``runs`` row in column order; ``rows`` maps each of :data:`RUN_TABLES`
+    to its rows of the run, sorted.
+    """
+
+    run: tuple[Any, ...]
+    rows: dict[str, list[tuple[Any, ...]]]
+
+    @property
+    def run_id(self) -> str:
+        return str(self.run[0])
+
+    def describe(self) -> str:
+        """``suite: env / agent / attack / defense, seed N``."""
+        suite, env, agent, attack, defense, seed = (
+            self.run[_RUN_COLUMN[name]]
+            for name in ("suite", "env", "agent", "attack", "defense", "seed"))
+        return f"{suite}: {env} / {agent} / {attack} / {defense}, seed {seed}"
+
+    def difference(self, other: StoredRun) -> str | None:
+        """The first thing that differs from ``other``, in words; None when both are equal."""
+        for name, column in _RUN_COLUMN.items():
+            if self.run[column] != other.run[column]:
+                return f"{name} {_short(self.run[column])} vs {_short(other.run[column])}"
+        for table, key_columns in RUN_TABLES.items():
+            mine, theirs = self.rows[table], other.rows[table]
+            if mine != theirs:
+                first = min(set(mine) ^ set(theirs), key=repr, default=None)
+                key = () if first is None else first[1:1 + key_columns]
+                where = f" at {', '.join(map(str, key))}" if key else ""
+                return f"{table}{where} ({len(mine)} vs {len(theirs)} rows)"
+        return None
+
+
+_RUN_COLUMN = {name: i for i, name in enumerate(
+    ("run_id", "suite", "env", "agent", "attack", "defense", "seed", "spec_json", "status",
+     "error", "started_at", "finished_at", "provenance_json"))}
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 class StoreError(RuntimeError):
     """The store cannot be opened or written (a newer schema version, a file that is not a
     store, an unwritable folder); the message names the file."""
@@ -96,25 +147,35 @@ class Store:
     Args:
         path: the database file. Its folder is created when ``create`` is true.
         create: create the file and schema when missing; otherwise a missing file raises.
+        readonly: open an existing store for reading only (nothing is written to it, not
+            even its schema; ``create`` is ignored).
 
     Raises:
         StoreError: the file is missing (``create=False``), not an SQLite database, another
             program's database, from a newer Bellwether, or cannot be created or written.
     """
 
-    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+    def __init__(self, path: str | Path, *, create: bool = True, readonly: bool = False) -> None:
         self.path = Path(path)
+        create = create and not readonly
         if not self.path.is_file() and not create:
             raise StoreError(f"{self.path}: no results store here (run a suite first)")
         try:
             if create:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._con = sqlite3.connect(self.path, isolation_level=None, timeout=BUSY_TIMEOUT_S)
+            target = f"{self.path.absolute().as_uri()}?mode=ro" if readonly else self.path
+            self._con = sqlite3.connect(target, isolation_level=None, timeout=BUSY_TIMEOUT_S,
+                                        uri=readonly)
         except (OSError, sqlite3.Error) as exc:
             raise StoreError(f"{self.path}: cannot create or open the results store ({exc}); "
                              "check that its folder is a writable directory") from None
         try:
             self._check_existing()  # reads only: a refused file is left byte for byte as it was
+            if readonly:
+                if not self._tables():
+                    raise StoreError(f"{self.path}: not a Bellwether results store: it holds "
+                                     "no tables")
+                return
             self._con.execute("pragma foreign_keys = on")
             self._con.execute("pragma journal_mode = wal")
             self._init_schema()
@@ -131,12 +192,19 @@ class Store:
             raise
 
     @classmethod
-    def in_results(cls, results_dir: str | Path, *, create: bool = True) -> Store:
-        return cls(Path(results_dir) / STORE_FILENAME, create=create)
+    def in_results(cls, results_dir: str | Path, *, create: bool = True,
+                   readonly: bool = False) -> Store:
+        return cls(Path(results_dir) / STORE_FILENAME, create=create, readonly=readonly)
 
     def _tables(self) -> set[str]:
         return {row[0] for row in self._con.execute(
             "select name from sqlite_master where type = 'table'")}
+
+    @property
+    def schema_version(self) -> int:
+        """The ``schema_version`` of ``meta``."""
+        return int(self._con.execute(
+            "select value from meta where key = 'schema_version'").fetchone()[0])
 
     def _check_existing(self) -> None:
         """Refuse a database that is not a store of a schema version this code reads."""
@@ -225,6 +293,26 @@ class Store:
             self._con.executemany(
                 "insert or replace into metrics values (?,?,?)",
                 [(run_id, k, _finite_or_none(v)) for k, v in sorted(metrics.items())])
+
+    def write_stored_runs(self, runs: Iterable[StoredRun]) -> None:
+        """Insert or replace runs with their rows exactly as another store held them, all in
+        one transaction (``bellwether merge``)."""
+        try:
+            with self._transaction():
+                for run in runs:
+                    for table in RUN_TABLES:
+                        self._con.execute(f"delete from {table} where run_id = ?",
+                                          (run.run_id,))
+                    self._con.execute(
+                        f"insert or replace into runs ({', '.join(_RUN_COLUMN)}) values "
+                        f"({','.join('?' * len(_RUN_COLUMN))})", run.run)
+                    for table, rows in run.rows.items():
+                        columns = _TABLE_COLUMNS[table]
+                        self._con.executemany(
+                            f"insert into {table} ({', '.join(columns)}) values "
+                            f"({','.join('?' * len(columns))})", rows)
+        except sqlite3.OperationalError as exc:
+            raise StoreError(f"{self.path}: cannot write the merged runs ({exc})") from None
 
     # -- claims (harness.runner.claims) ------------------------------------------------------
 
@@ -330,6 +418,23 @@ class Store:
             out.setdefault(run_id, {})[name] = np.array(flat, dtype=np.float64).reshape(
                 json.loads(shape_json))
         return out
+
+    def stored_runs(self) -> dict[str, StoredRun]:
+        """``run_id -> StoredRun``: every run's rows exactly as stored (no NaN decoding)."""
+        runs = {row[0]: StoredRun(tuple(row), {t: [] for t in RUN_TABLES})
+                for row in self._con.execute(
+                    f"select {', '.join(_RUN_COLUMN)} from runs order by run_id")}
+        for table, columns in _TABLE_COLUMNS.items():
+            for row in self._con.execute(f"select {', '.join(columns)} from {table} "
+                                         f"order by {', '.join(columns)}"):
+                if row[0] in runs:
+                    runs[row[0]].rows[table].append(tuple(row))
+        return runs
+
+
+_TABLE_COLUMNS = {"metrics": ("run_id", "name", "value"),
+                  "curves": ("run_id", "step", "name", "value"),
+                  "arrays": ("run_id", "name", "shape_json", "values_json")}
 
 
 class _Transaction:
