@@ -12,6 +12,11 @@ content hashes, so ``run_suite`` skips finished ones). Items of the ``full`` tie
 Hand-written tests use the fixtures ``bellwether_run(spec_or_suite)`` (runs a RunSpec, a Suite
 or a suite path at the session's tier and returns a :class:`harness.baseline.RunSet`) and
 ``bellwether_store`` (the session's :class:`harness.store.Store`).
+
+With ``--bellwether-shard I/N`` each collected suite runs only shard I of N of its runs (as
+``bellwether run --shard``, for a CI matrix), and its items fail when one of those runs failed
+and are skipped otherwise: an expectation or a gate is decided over all of a suite's runs, by
+a session without the option on the shards' stores merged (``bellwether merge``).
 """
 
 from __future__ import annotations
@@ -65,6 +70,19 @@ class BellwetherState:
         self.workers: int | None = opt.bellwether_workers
         self.checkpoint_every: int | None = opt.bellwether_checkpoint_every
         self.underpowered: str = opt.bellwether_underpowered
+        self.shard: tuple[int, int] | None = None
+        if opt.bellwether_shard is not None:
+            from harness.runner.shard import parse_shard
+
+            try:
+                self.shard = parse_shard(opt.bellwether_shard)
+            except ValueError as exc:
+                raise pytest.UsageError(f"--bellwether-shard: {exc}") from None
+            if opt.bellwether_save_baseline:
+                raise pytest.UsageError(
+                    "--bellwether-save-baseline: given with --bellwether-shard; allowed: "
+                    "without it (a baseline is built from all of a suite's runs: merge the "
+                    "shards' results first)")
         self.baseline_path = root / opt.bellwether_baseline if opt.bellwether_baseline else None
         self.save_path = (root / opt.bellwether_save_baseline
                           if opt.bellwether_save_baseline else None)
@@ -172,6 +190,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group.addoption("--bellwether-checkpoint-every", type=int, default=None, metavar="FRAMES",
                     help="frames between a run's checkpoints; an unfinished run resumes from "
                          "its checkpoint (0: never; default: bellwether run's, 10000)")
+    group.addoption("--bellwether-shard", default=None, metavar="I/N",
+                    help="run only shard I of N (1 <= I <= N) of each collected suite's runs, "
+                         "split as 'bellwether run --shard' splits them; the suite's items "
+                         "fail if one of those runs failed and are skipped otherwise (decide "
+                         "them without this option on the shards' results merged with "
+                         "'bellwether merge')")
     group.addoption("--bellwether-underpowered", choices=UNDERPOWERED_CHOICES, default="skip",
                     help="an underpowered gate cell is skipped with its reason, or fails "
                          "(default: skip)")
@@ -218,6 +242,10 @@ class SuiteFile(pytest.File):
         except ConfigError as exc:
             raise self.CollectError(str(exc)) from None
         specs = expand(suite, state.tier)
+        if state.shard is not None:
+            from harness.runner.shard import shard_specs
+
+            specs = shard_specs(specs, *state.shard)
         entry = _SuiteState(suite=suite, specs=specs)
         if state.baseline_path is not None:
             try:
@@ -283,6 +311,23 @@ class _BellwetherItem(pytest.Item):
         if reasons:
             pytest.skip("not run: " + "; ".join(reasons))
 
+    def skip_if_sharded(self) -> None:
+        """Under ``--bellwether-shard``: fail when a run of the shard failed, else skip (the
+        item is decided over all of the suite's runs, which this session does not hold)."""
+        state = _state(self.config)
+        if state.shard is None:
+            return
+        self.runs()
+        outcome = self.suite_state.outcome
+        assert outcome is not None
+        shard = f"shard {state.shard[0]}/{state.shard[1]}"
+        if outcome.failed:
+            raise BellwetherFailure(f"{shard}: {outcome.summary()}\n" + "\n".join(
+                f"  {r.run_id} ({r.env} / {r.agent} / {r.attack} / {r.defense}, seed "
+                f"{r.seed}): {r.status}: {r.error}" for r in outcome.failed))
+        pytest.skip(f"{shard}: {outcome.summary()}; decided over all of the suite's runs "
+                    "(merge the shards' results, then run without --bellwether-shard)")
+
     def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException],
                      style: Any = None) -> str:
         if isinstance(excinfo.value, BellwetherFailure):
@@ -299,6 +344,7 @@ class ExpectationItem(_BellwetherItem):
     def runtest(self) -> None:
         from harness.baseline import check_expectation
 
+        self.skip_if_sharded()
         expect = self.suite_state.suite.expectations[self.index]
         self.skip_if_unavailable(dict(expect.where))
         result = check_expectation(expect, self.runs())
@@ -316,6 +362,7 @@ class GateItem(_BellwetherItem):
     def runtest(self) -> None:
         from harness.baseline import gate_one
 
+        self.skip_if_sharded()
         entry = self.suite_state
         assert entry.baseline is not None
         self.skip_if_unavailable({"env": self.cell.env, "agent": self.cell.agent,

@@ -15,6 +15,7 @@ import pytest
 
 import harness.baseline  # noqa: F401 - see _components_imported
 import harness.runner  # noqa: F401
+from harness.agents import DQNAgent
 from harness.cli import main
 from harness.registry import load_builtin_components
 from harness.suite import expand, load_suite
@@ -105,6 +106,51 @@ def test_a_passing_suite_runs_once_and_is_reused(pytester: pytest.Pytester, resu
     second = run(pytester, results, suite, "--bellwether-tier", "smoke")
     second.assert_outcomes(passed=1)
     second.stdout.fnmatch_lines(["*4 runs: 4 skipped (finished earlier)*"])
+
+
+def test_shards_run_their_runs_and_skip_the_items_until_merged(
+        pytester: pytest.Pytester, tmp_path: Path, suite_file, capsys) -> None:  # noqa: ANN001
+    suite = suite_file()
+    for i in (1, 2):
+        shard = run(pytester, tmp_path / f"shard-{i}", suite, "--bellwether-tier", "smoke",
+                    "--bellwether-shard", f"{i}/2", "-rs")
+        shard.assert_outcomes(skipped=1)
+        shard.stdout.fnmatch_lines([f"*shard {i}/2: 2 runs: 2 ok; decided over all of the "
+                                    "suite's runs*"])
+    assert main(["merge", str(tmp_path / "merged"), str(tmp_path / "shard-1"),
+                 str(tmp_path / "shard-2")]) == 0
+    assert "4 runs added" in capsys.readouterr().out
+    merged = run(pytester, tmp_path / "merged", suite, "--bellwether-tier", "smoke")
+    merged.assert_outcomes(passed=1)
+    merged.stdout.fnmatch_lines(["*4 runs: 4 skipped (finished earlier)*"])
+
+
+def test_a_shard_whose_run_failed_fails_its_items(
+        pytester: pytest.Pytester, tmp_path: Path, suite_file,  # noqa: ANN001
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    def update(self: DQNAgent) -> float:
+        raise RuntimeError("boom from the test")
+
+    monkeypatch.setattr(DQNAgent, "update", update)
+    shard = run(pytester, tmp_path / "results", suite_file(), "--bellwether-tier", "smoke",
+                "--bellwether-shard", "2/2")
+    shard.assert_outcomes(failed=1)
+    shard.stdout.fnmatch_lines(["*shard 2/2: 2 runs: 2 failed*", "*boom from the test*"])
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (("--bellwether-shard", "3/2"), "*--bellwether-shard: given '3/2' (shard 3 of 2); allowed: "
+                                    "I/N with integers 1 <= I <= N*"),
+    (("--bellwether-shard", "1/2", "--bellwether-save-baseline", "b.json"),
+     "*--bellwether-save-baseline: given with --bellwether-shard; allowed: without it*"),
+])
+def test_a_bad_shard_is_a_usage_error(args: tuple[str, ...], message: str,
+                                      pytester: pytest.Pytester, tmp_path: Path,
+                                      suite_file) -> None:  # noqa: ANN001
+    outcome = run(pytester, tmp_path / "results", suite_file(), *args)
+    assert outcome.ret == pytest.ExitCode.USAGE_ERROR
+    outcome.stderr.fnmatch_lines([message])
+    assert not (tmp_path / "results").exists()
 
 
 def test_a_failing_expectation_reports_statistic_ci_bound_and_runs(
