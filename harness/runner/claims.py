@@ -44,6 +44,7 @@ RECHECK_S = 2.0
 
 
 def utc_now() -> datetime:
+    """This moment, timezone-aware in UTC (claims store it in ISO 8601)."""
     return datetime.now(timezone.utc)
 
 
@@ -70,6 +71,7 @@ def owner_gone(claim: Claim, *, host: str, now: datetime, stale_after_s: float) 
 
 
 def describe_claim(claim: Claim) -> str:
+    """Who holds ``claim`` and since when, for log lines."""
     return (f"pid {claim.pid} on {claim.host} (claimed {claim.started_at}, last heartbeat "
             f"{claim.heartbeat_at})")
 

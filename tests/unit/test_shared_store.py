@@ -8,6 +8,7 @@ import socket
 import sqlite3
 import subprocess
 import sys
+import time
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 
@@ -130,6 +131,7 @@ def test_the_heartbeat_refreshes_the_claims_held(tmp_path: Path) -> None:
         deadline = datetime.now(timezone.utc) + timedelta(seconds=10)
         while store.claims()[0].heartbeat_at == before:
             assert datetime.now(timezone.utc) < deadline, "no heartbeat"
+            time.sleep(0.01)
         assert store.claims()[0].started_at == before
 
 
