@@ -1,4 +1,4 @@
-"""The ``bellwether`` command: run | validate | leaderboard | compare | list | schema.
+"""The ``bellwether`` command: run | validate | leaderboard | compare | merge | list | schema.
 
 Exit codes: 0 every run ok, 1 some run failed or diverged, an ``[[expect]]`` failed (``run
 --check``, ``compare``), or the store or leaderboard could not be written after runs finished;
@@ -65,6 +65,18 @@ def build_parser() -> argparse.ArgumentParser:
                           "(ISO 8601, e.g. 2026-12-21T20:30; UTC without an offset), after a "
                           "fix; each new record replaces the old one when its run ends, so "
                           "the same command, run again, reruns only those still older")
+    run.add_argument("--shard", type=str, default=None, metavar="I/N",
+                     help="run only shard I of N (1 <= I <= N) of the selected runs, for a CI "
+                          "matrix: a deterministic split by run id, the same in every "
+                          "process, that keeps an attacked or defended run with its clean "
+                          "run; combine the shards' results with 'bellwether merge'")
+    run.add_argument("--wait", action="store_true",
+                     help="wait until another 'bellwether run' on the same --results has "
+                          "stored the runs it is running (it claimed them in the store), "
+                          "instead of leaving them to it (counted 'running elsewhere' in the "
+                          "summary); either way, a claim whose process died (on this host) or "
+                          "whose heartbeat is older than 2 minutes is taken over and its run "
+                          "resumes from its checkpoint")
 
     validate = sub.add_parser("validate", help="check a suite without running anything")
     validate.add_argument("suite", type=Path)
@@ -106,6 +118,18 @@ def build_parser() -> argparse.ArgumentParser:
                               "while a run is not ok or an [[expect]] fails")
     compare.add_argument("--force", action="store_true",
                          help="with --save: write the baseline from the ok runs even so")
+
+    merge = sub.add_parser(
+        "merge", help="combine results stores (e.g. the shards of a CI matrix) into one",
+        description="Copy every run of the SRC stores into DEST (created when missing). Each "
+                    "run appears once; a run id whose record differs between two stores, or "
+                    "stores of different schema versions, are refused (exit 2) and nothing "
+                    "is written. Rebuild the leaderboard afterwards with 'bellwether "
+                    "leaderboard --results DEST'.")
+    merge.add_argument("dest", type=Path, metavar="DEST",
+                       help="results folder (or .sqlite store file) to merge into")
+    merge.add_argument("sources", type=Path, nargs="+", metavar="SRC",
+                       help="results folders (or .sqlite store files) to merge from")
 
     sub.add_parser("list", help="list every registered component with its parameters")
     return parser
@@ -166,6 +190,21 @@ def _only(specs: list[RunSpec], filters: list[str]) -> list[RunSpec]:
                 raise _OptionError(f"--only: given {key}={value!r}; allowed: {key} = one of "
                                    f"{', '.join(known)}")
     return [s for s in specs if all(labels(s)[k] in v for k, v in wanted.items())]
+
+
+def _shard(specs: list[RunSpec], text: str) -> list[RunSpec]:
+    """The runs of ``--shard I/N`` among ``specs``.
+
+    Raises:
+        _OptionError: ``text`` is not ``I/N`` with 1 <= I <= N.
+    """
+    from harness.runner.shard import parse_shard, shard_specs
+
+    try:
+        index, count = parse_shard(text)
+    except ValueError as exc:
+        raise _OptionError(f"--shard: {exc}") from None
+    return shard_specs(specs, index, count)
 
 
 def _moment(text: str, option: str) -> datetime:
@@ -288,7 +327,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Console(highlight=False, soft_wrap=True)
     err = Console(stderr=True, highlight=False, soft_wrap=True)
     handler = {"run": _cmd_run, "validate": _cmd_validate, "leaderboard": _cmd_leaderboard,
-               "compare": _cmd_compare, "list": _cmd_list, "schema": _cmd_schema}[args.command]
+               "compare": _cmd_compare, "merge": _cmd_merge, "list": _cmd_list,
+               "schema": _cmd_schema}[args.command]
     try:
         return handler(args, out, err)
     except KeyboardInterrupt:  # outside the runs (those report their own summary)
@@ -339,6 +379,10 @@ def _cmd_run(args: argparse.Namespace, out: Console, err: Console) -> int:
         return EXIT_CONFIG
     try:
         specs = _only(expand(suite), args.only)
+        if args.shard is not None:
+            specs = _shard(specs, args.shard)
+        if args.wait:
+            options["wait_for_others"] = True
         if args.rerun_before is not None:
             options["rerun_before"] = _moment(args.rerun_before, "--rerun-before")
     except _OptionError as exc:
@@ -559,6 +603,20 @@ def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
               for k in ("ok", "regressed", "underpowered", "failed")}
     out.print("gate: " + ", ".join(f"{n} {k}" for k, n in counts.items()), markup=False)
     return EXIT_RUN_FAILED if counts["regressed"] or counts["failed"] or missed else EXIT_OK
+
+
+def _cmd_merge(args: argparse.Namespace, out: Console, err: Console) -> int:
+    """Exit 0: merged; 2: refused (nothing written)."""
+    from harness.merge import MergeError, merge_stores
+
+    try:
+        result = merge_stores(args.dest, args.sources)
+    except MergeError as exc:
+        err.print(f"error: merge: {exc}", markup=False)
+        return EXIT_CONFIG
+    out.print(f"merged {len(args.sources)} stores into {result.dest}: {len(result.added)} "
+              f"runs added, {len(result.already)} held already", markup=False)
+    return EXIT_OK
 
 
 def _cmd_list(args: argparse.Namespace, out: Console, err: Console) -> int:
