@@ -5,8 +5,8 @@ The pytest plugin and ``bellwether compare`` share everything here:
 - :func:`collect_runs` reads the stored runs of a suite's specs into a :class:`RunSet`;
 - :func:`check_expectation` evaluates one ``[[expect]]`` bound over the matching runs;
 - :func:`build_baseline` / :func:`write_baselines` / :func:`load_baselines` make and read a
-  baseline file, and :func:`check_provenance` refuses one made from another suite, tier or
-  set of package versions;
+  baseline file, and :func:`check_provenance` refuses one made from another suite, tier,
+  set of package versions or plugin version;
 - :func:`gate_suite` runs :func:`harness.gate.gate_cell` for every (expectation, cell).
 
 A baseline file (JSON, keys sorted, so the same runs always give the same bytes)::
@@ -15,6 +15,7 @@ A baseline file (JSON, keys sorted, so the same runs always give the same bytes)
      "suites": {"<suite name>": {
         "suite": "<name>", "suite_hash": "<Suite.suite_hash()>", "tier": "smoke",
         "versions": {"torch": "2.14.1", ...},           # harness.suite.package_versions()
+        "plugins": {"mypkg.components": "mypkg 1.2.0"}, # only when the suite uses plugins
         "cells": [{"env": ..., "agent": ..., "attack": "none", "defense": "none",
                    "metric": "return/test", "seeds": [0, 1], "values": [12.5, 13.0],
                    "run_ids": ["...", "..."]}, ...]}}}
@@ -26,8 +27,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +39,7 @@ from harness.gate import GateResult, gate_cell
 from harness.leaderboard.tables import CellKey, first_line
 from harness.stats import STATS, stratified_bootstrap_ci
 from harness.store import Store
-from harness.suite import ExpectEntry, RunSpec, Suite, Tier, package_versions
+from harness.suite import ExpectEntry, RunSpec, Suite, Tier, package_versions, suite_plugins
 
 BASELINE_FORMAT = 1
 CI_ALPHA = 0.05
@@ -234,6 +236,7 @@ class SuiteBaseline:
     tier: str
     versions: Mapping[str, str | None]
     cells: tuple[BaselineCell, ...]
+    plugins: Mapping[str, str] = field(default_factory=dict)  # source -> identity
 
     def cell(self, cell: CellKey, metric: str) -> BaselineCell | None:
         """The stored values of ``metric`` of ``cell``, or None."""
@@ -243,6 +246,7 @@ class SuiteBaseline:
         """The suite's entry of the baseline file (see the module docstring)."""
         return {"suite": self.suite, "suite_hash": self.suite_hash, "tier": self.tier,
                 "versions": dict(self.versions),
+                **({"plugins": dict(self.plugins)} if self.plugins else {}),
                 "cells": [{"env": c.env, "agent": c.agent, "attack": c.attack,
                            "defense": c.defense, "metric": c.metric, "seeds": list(c.seeds),
                            "values": list(c.values), "run_ids": list(c.run_ids)}
@@ -271,7 +275,20 @@ def build_baseline(suite: Suite, tier: Tier, runs: RunSet) -> SuiteBaseline:
                 metric=metric, seeds=tuple(v.seed for v in mine),
                 values=tuple(v.value for v in mine), run_ids=tuple(v.run_id for v in mine)))
     return SuiteBaseline(suite=suite.name, suite_hash=suite.suite_hash(), tier=tier,
-                         versions=package_versions(), cells=tuple(cells))
+                         versions=package_versions(), cells=tuple(cells),
+                         plugins=plugin_identities(suite))
+
+
+def plugin_identities(suite: Suite) -> dict[str, str]:
+    """``source -> identity`` of the plugins whose version enters the suite's run ids."""
+    out = {}
+    for source, plugin in suite_plugins(suite).items():
+        if plugin.identity is not None:
+            # a file by its path from the suite's folder, so a baseline fits every checkout
+            name = (os.path.relpath(source, suite.file.parent) if os.path.isabs(source)
+                    else source)
+            out[name] = plugin.identity
+    return dict(sorted(out.items()))
 
 
 def write_baselines(path: str | Path, baselines: Iterable[SuiteBaseline]) -> Path:
@@ -322,7 +339,9 @@ def load_baselines(path: str | Path) -> dict[str, SuiteBaseline]:
                 run_ids=tuple(str(r) for r in c["run_ids"])) for c in entry["cells"])
             out[name] = SuiteBaseline(suite=entry["suite"], suite_hash=entry["suite_hash"],
                                       tier=entry["tier"], versions=dict(entry["versions"]),
-                                      cells=cells)
+                                      cells=cells,
+                                      plugins={str(k): str(v) for k, v in
+                                               dict(entry.get("plugins") or {}).items()})
         except (KeyError, TypeError, ValueError) as exc:
             raise BaselineError(f"{file}: suites.{name}: given a malformed entry ({exc!r}); "
                                 "allowed suite, suite_hash, tier, versions and cells with env, "
@@ -350,12 +369,13 @@ def select_baseline(baselines: Mapping[str, SuiteBaseline], suite: Suite, tier: 
 
 def check_provenance(baseline: SuiteBaseline, suite: Suite, tier: Tier,
                      path: str | Path) -> None:
-    """Refuse a baseline made from another suite file, tier or set of package versions.
+    """Refuse a baseline made from another suite file, tier, set of package versions or
+    plugin version.
 
     Raises:
         BaselineError: naming each differing field (``suite_hash``, ``tier``,
-            ``versions.<package>``) with the baseline's and the current value, and how to
-            refresh the baseline.
+            ``versions.<package>``, ``plugins.<plugin>``) with the baseline's and the current
+            value, and how to refresh the baseline.
     """
     current = {"suite_hash": suite.suite_hash(), "tier": tier}
     stored = {"suite_hash": baseline.suite_hash, "tier": baseline.tier}
@@ -363,6 +383,10 @@ def check_provenance(baseline: SuiteBaseline, suite: Suite, tier: Tier,
     for name in sorted(set(installed) | set(baseline.versions)):
         current[f"versions.{name}"] = installed.get(name)
         stored[f"versions.{name}"] = baseline.versions.get(name)
+    plugins = plugin_identities(suite)
+    for name in sorted(set(plugins) | set(baseline.plugins)):
+        current[f"plugins.{name}"] = plugins.get(name)
+        stored[f"plugins.{name}"] = baseline.plugins.get(name)
     differing = [f"suites.{suite.name}.{key}: baseline has {stored[key]!r}, now {current[key]!r}"
                  for key in current if stored[key] != current[key]]
     if differing:

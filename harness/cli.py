@@ -93,7 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--save", action="store_true",
                          help="write the runs as the baseline instead of comparing")
 
-    sub.add_parser("list", help="list every registered component with its parameters")
+    sub.add_parser("list", help="list every registered component with its provider and "
+                                "parameters")
     return parser
 
 
@@ -495,14 +496,25 @@ def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
 
 
 def _cmd_list(args: argparse.Namespace, out: Console, err: Console) -> int:
+    """Every registered component with its provider (``bellwether <version>`` for the
+    built-ins, ``<distribution> <version>`` for an entry point plugin) and its parameters;
+    exit 2 when an installed plugin is refused."""
+    from harness.errors import ConfigError
+    from harness.plugins import load_components
     from harness.registry import all_registries
 
+    try:
+        load_components()
+    except ConfigError as exc:
+        err.print(f"error: {exc}", markup=False)
+        return EXIT_CONFIG
     for kind, registry in all_registries().items():
         out.print(f"[bold]{kind}s[/bold] ({len(registry)})")
         if not len(registry):
             out.print("  (none registered yet)")
         for entry in registry:
-            out.print(f"  {entry.name:<30} {entry.summary}", markup=False)
+            out.print(f"  {entry.name:<30} ({entry.provider.label}) {entry.summary}",
+                      markup=False)
             for name, field in entry.config.model_fields.items():
                 default = field.get_default(call_default_factory=True)
                 out.print(f"      {name} = {default!r}", markup=False)

@@ -22,15 +22,16 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from harness.errors import ConfigError
 from harness.metrics.names import is_known_metric
+from harness.plugins import PluginRef, load_components
 from harness.registry import (
     AGENTS,
     CRITICS,
     DETECTORS,
     ENVS,
     REGULARIZERS,
+    Provider,
     Registry,
     config_error_from_validation,
-    load_builtin_components,
 )
 
 
@@ -42,11 +43,15 @@ Label = Annotated[str, Field(min_length=1, max_length=80, pattern=r"^[A-Za-z0-9_
 
 
 class SuiteSection(_Strict):
-    """``[suite]``: the suite's name and seeds (a list, or n meaning 0..n-1)."""
+    """``[suite]``: the suite's name and seeds (a list, or n meaning 0..n-1), and the plugins
+    (module names, or ``.py`` files relative to the suite file) imported before the rest of
+    the suite is validated (``harness.plugins``)."""
 
     name: Label
     seeds: list[Annotated[int, Field(ge=0)]] | Annotated[int, Field(ge=1, le=1000)]
     description: str = ""
+    plugins: list[Annotated[str, Field(min_length=1, max_length=500)]] = Field(
+        default_factory=list)
 
     @field_validator("seeds")
     @classmethod
@@ -274,8 +279,25 @@ class BudgetSpec(_Frozen):
     eval_episodes: int
 
 
+class PluginSpec(_Frozen):
+    """A plugin a run needs: what a worker imports, and what enters the run id.
+
+    Attributes:
+        source: a module name or an absolute ``.py`` path.
+        identity: ``<distribution> <version>``, or a hash of the plugin's source; None for
+            Bellwether's own modules (versioned with Bellwether).
+        label: how ``bellwether list`` and the provenance name it.
+    """
+
+    source: str
+    identity: str | None
+    label: str
+
+
 class RunSpec(_Frozen):
-    """One fully resolved run. ``run_id`` hashes the canonical spec plus package versions."""
+    """One fully resolved run. ``run_id`` hashes the canonical spec plus package versions,
+    plus the identities of the plugins it needs when it needs any (so a run of built-in
+    components only keeps its id, and a changed plugin gets new ids)."""
 
     suite: str
     env: EnvSpec
@@ -285,14 +307,26 @@ class RunSpec(_Frozen):
     detectors: tuple[ComponentSpec, ...] = ()
     budget: BudgetSpec
     seed: int
+    # The suite's [suite] plugins and the providers of its plugin components, by source.
+    plugins: tuple[PluginSpec, ...] = ()
 
     def canonical_json(self) -> str:
-        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        data = self.model_dump(mode="json", exclude={"plugins"})
+        return json.dumps(data, sort_keys=True, separators=(",", ":"))
+
+    @property
+    def plugin_identities(self) -> list[str]:
+        """The identities of the plugins that enter the run id, sorted (no paths: a run id
+        is the same in every checkout)."""
+        return sorted({p.identity for p in self.plugins if p.identity is not None})
 
     @cached_property
     def run_id(self) -> str:
-        payload = json.dumps({"spec": json.loads(self.canonical_json()),
-                              "versions": package_versions()}, sort_keys=True)
+        data: dict[str, Any] = {"spec": json.loads(self.canonical_json()),
+                                "versions": package_versions()}
+        if self.plugin_identities:
+            data["plugins"] = self.plugin_identities
+        payload = json.dumps(data, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
     @property
@@ -340,7 +374,8 @@ class Suite:
     def __init__(self, model: SuiteModel, file: Path, envs: list[EnvSpec], agents: list[AgentSpec],
                  attacks: list[ComponentSpec], scorers: list[ComponentSpec],
                  defenses: list[DefenseSpec],
-                 env_rules: Mapping[str, EnvRule] | None = None) -> None:
+                 env_rules: Mapping[str, EnvRule] | None = None,
+                 plugins: Iterable[PluginSpec] = ()) -> None:
         self.model = model
         self.file = file
         self.envs = envs
@@ -349,6 +384,7 @@ class Suite:
         self.scorers = scorers
         self.defenses = defenses
         self.env_rules = dict(env_rules or {})
+        self.plugins = tuple(plugins)  # [suite] plugins, in order
 
     def rule(self, env: EnvSpec) -> EnvRule:
         """Which agents train on ``env`` and whether it is attacked (``[[env]] agents`` and
@@ -398,6 +434,8 @@ class Suite:
     def suite_hash(self) -> str:
         """Content hash of the validated suite (key order independent)."""
         data = self.model.model_dump(mode="json")
+        if not data["suite"]["plugins"]:
+            data["suite"].pop("plugins")
         for env in data["env"]:
             # keys added after baselines were first written hash only when set, so a suite
             # that does not use them keeps its hash (and its committed baselines)
@@ -428,6 +466,9 @@ def load_suite(path: str | Path) -> Suite:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("", None, "valid TOML", given_repr=f"malformed TOML ({exc})",
                           file=file) from None
+    # installed plugins (entry points, BELLWETHER_PLUGINS) are no part of the file: their
+    # errors name the plugin, not the suite
+    load_components()
     try:
         return _validate(data, file)
     except ConfigError as exc:
@@ -439,7 +480,9 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
         model = SuiteModel.model_validate(data)
     except ValidationError as exc:
         raise config_error_from_validation(exc, SuiteModel) from None
-    load_builtin_components()
+    providers = load_components(
+        PluginRef(source, f"suite.plugins[{i}]", file.parent, file)
+        for i, source in enumerate(model.suite.plugins))
     from attacks import ATTACKS
 
     entries = [(i, spec) for i, e in enumerate(model.env) for spec in _resolve_env(e, f"env[{i}]")]
@@ -473,7 +516,8 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
                             threshold=(e.threshold if e.threshold is not None
                                        else DEFAULT_DEFENSE_Z))
                 for d, e in zip(detectors, model.detector) if e.mode is not None]
-    suite = Suite(model, file, envs, agents, attacks, scorers, defenses, rules)
+    suite = Suite(model, file, envs, agents, attacks, scorers, defenses, rules,
+                  plugins=dict.fromkeys(_plugin_spec(p) for p in providers))
     for i, expect in enumerate(model.expect):
         _check_expect(expect, suite, f"expect[{i}]")
     return suite
@@ -707,15 +751,46 @@ def _check_expect(expect: ExpectEntry, suite: Suite, path: str) -> None:
 def expand(suite: Suite, tier: Tier = "full") -> list[RunSpec]:
     """The run matrix env × agent × (none + attacks) × (no defense + defenses) × seed,
     with the budget of ``tier`` (see :meth:`Suite.budget`); an env's ``agents`` and
-    ``attacks`` keys narrow its part of it."""
+    ``attacks`` keys narrow its part of it. Each run needs the suite's ``[suite] plugins``
+    and the plugins that provide its components (``RunSpec.plugins``)."""
     budget = suite.budget(tier)
     specs = []
     for env in suite.envs:
         for agent in suite.agents_on(env):
             for attack in [None, *suite.attacks_on(env)]:
                 for defense in [None, *suite.defenses_on(env)]:
+                    plugins = _run_plugins(suite, env, agent, attack, defense)
                     for seed in suite.seeds:
                         specs.append(RunSpec(suite=suite.name, env=env, agent=agent, attack=attack,
                                              defense=defense, detectors=tuple(suite.scorers),
-                                             budget=budget, seed=seed))
+                                             budget=budget, seed=seed, plugins=plugins))
     return specs
+
+
+def _plugin_spec(provider: Provider) -> PluginSpec:
+    assert provider.source is not None, provider  # a plugin always has a source
+    return PluginSpec(source=provider.source, identity=provider.identity, label=provider.label)
+
+
+def suite_plugins(suite: Suite) -> dict[str, PluginSpec]:
+    """``source -> PluginSpec`` of every plugin any run of ``suite`` needs."""
+    return {p.source: p for spec in expand(suite) for p in spec.plugins}
+
+
+def _run_plugins(suite: Suite, env: EnvSpec, agent: AgentSpec, attack: ComponentSpec | None,
+                 defense: DefenseSpec | None) -> tuple[PluginSpec, ...]:
+    """The suite's plugins and the providers of the run's components, sorted by source."""
+    from attacks import ATTACKS
+
+    used = [(ENVS, env.id), (AGENTS, agent.id), (CRITICS, agent.critic.id)]
+    if agent.critic.match_params_of is not None:
+        used.append((CRITICS, agent.critic.match_params_of))
+    used += [(REGULARIZERS, r.id) for r in agent.regularizers]
+    used += [(ATTACKS, attack.id)] if attack is not None else []
+    used += [(DETECTORS, d.id) for d in [*suite.scorers, *([defense] if defense else [])]]
+    found = {p.source: p for p in suite.plugins}
+    for registry, name in used:
+        provider = registry.get(name).provider
+        if provider.source is not None:
+            found.setdefault(provider.source, _plugin_spec(provider))
+    return tuple(found[source] for source in sorted(found))

@@ -55,6 +55,7 @@ from harness.checkpoint import (
 )
 from harness.errors import MissingExtraError
 from harness.record import RunRecord
+from harness.plugins import load_components
 from harness.registry import ENVS, load_builtin_components
 from harness.runner.detection import derive_detection_metrics
 from harness.runner.run import provenance, run_one
@@ -416,7 +417,7 @@ def failed_record(spec: RunSpec, error: str) -> RunRecord:
         run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
         attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
         spec_json=spec.canonical_json(), status="failed", error=error, started_at=now,
-        finished_at=now, provenance=provenance(numerics=False))
+        finished_at=now, provenance=provenance(numerics=False, spec=spec))
 
 
 def _timeout_error(run_timeout_s: float, how: str) -> str:
@@ -584,7 +585,9 @@ def _pool_worker_main(conn: multiprocessing.connection.Connection, files: _RunFi
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     quiet_torchrl(verbose)
-    load_builtin_components()  # before "ready", so a run's timeout clock measures the run
+    # before "ready", so a run's timeout clock measures the run; each run imports the
+    # [suite] plugins it needs itself (run_one)
+    load_components()
     conn.send(("ready",))
     while True:
         try:

@@ -23,7 +23,8 @@ from harness.critics.matching import build_critic
 from harness.envs import Split, build_split
 from harness.metrics.generalization import generalization_metrics, overestimation
 from harness.record import ATTENTION_MEAN, RunRecord
-from harness.registry import AGENTS, load_builtin_components
+from harness.plugins import ensure_plugins
+from harness.registry import AGENTS
 from harness.runner.detection import (
     SCORES_DIRNAME,
     build_monitor,
@@ -94,8 +95,8 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
         attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
         spec_json=spec.canonical_json(), status=status, error=error, started_at=started,
-        finished_at=_now(), provenance=provenance(checkpointer), metrics=metrics, curves=curves,
-        arrays=arrays)
+        finished_at=_now(), provenance=provenance(checkpointer, spec=spec), metrics=metrics,
+        curves=curves, arrays=arrays)
 
 
 def interrupt_behind(exc: BaseException) -> BaseException | None:
@@ -133,15 +134,18 @@ def cpu_facts() -> dict[str, object]:
             "numpy": np.__version__}
 
 
-def provenance(checkpointer: Checkpointer | None = None, *,
-               numerics: bool = True) -> dict[str, object]:
+def provenance(checkpointer: Checkpointer | None = None, *, numerics: bool = True,
+               spec: RunSpec | None = None) -> dict[str, object]:
     """Versions and machine facts stored with every run, and the frame a resumed run
     resumed from. ``numerics``: this process ran the run, so its torch threads and flush
     mode are the run's; a record the driver writes for a run that returned nothing passes
-    False and gets ``recorded_by = "driver"`` instead of them."""
+    False and gets ``recorded_by = "driver"`` instead of them. A run of ``spec`` that needs
+    plugins gets ``plugins``: source -> provider (distribution and version, or source hash)."""
     facts: dict[str, object] = {
         "versions": package_versions(), "python": platform.python_version(),
         "platform": platform.platform(), "cpu": cpu_facts()}
+    if spec is not None and spec.plugins:
+        facts["plugins"] = {p.source: p.label for p in spec.plugins}
     if numerics:
         facts["torch_threads"] = torch.get_num_threads()
         facts["flush_denormal"] = denormals_flushed()
@@ -156,7 +160,7 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
                         checkpointer: Checkpointer | None
                         ) -> tuple[dict[str, float], list[tuple[int, str, float]],
                                    dict[str, list[Any]]]:
-    load_builtin_components()
+    ensure_plugins(spec.plugins)
     wall_start = time.perf_counter()
     _seed_everything(spec.seed)
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels, spec.env.test_levels,
