@@ -1,7 +1,14 @@
-"""Shared fixtures: RNG isolation and small budgets."""
+"""Shared fixtures: RNG isolation, small budgets, and the test families.
+
+The ``fake/*`` families are fixtures of these tests, not user components: they register only
+through the plugin ``harness.envs.fixtures``, named here in ``BELLWETHER_PLUGINS`` so that
+every process the tests start (run workers, Ray workers, ``bellwether`` subprocesses)
+registers them too.
+"""
 
 from __future__ import annotations
 
+import os
 import random
 from collections.abc import Iterator
 from pathlib import Path
@@ -10,8 +17,16 @@ import numpy as np
 import pytest
 import torch
 
+from harness.plugins import PLUGINS_ENV, load_components
+
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = ROOT / "suites"
+TEST_PLUGIN = "harness.envs.fixtures"
+
+os.environ[PLUGINS_ENV] = os.pathsep.join(
+    [TEST_PLUGIN, *(p for p in os.environ.get(PLUGINS_ENV, "").split(os.pathsep)
+                    if p and p != TEST_PLUGIN)])
+load_components()
 
 
 # ``make test`` hands whole files to its workers in collection order (``--dist loadfile

@@ -1,12 +1,12 @@
 """Level families and splits.
 
 Importing this package registers the built-in families in ``ENVS``:
-``gymnasium/cartpole-physics``, ``gymnasium/frozenlake-maps``, and the test families
-``fake/corridor``, ``fake/entity-corridor`` and ``fake/point-reach`` (continuous actions).
-The Meta-World families ``metaworld/ml1-goals``, ``metaworld/ml1-hidden`` and ``metaworld/ml10``.
-The highway-env families ``highway/highway``, ``highway/merge``, ``highway/roundabout`` and
-``highway/intersection``.
-Optional backends (highway-env, metaworld) are never imported here.
+``gymnasium/cartpole-physics`` and ``gymnasium/frozenlake-maps``. The Meta-World families
+``metaworld/ml1-goals``, ``metaworld/ml1-hidden`` and ``metaworld/ml10``. The highway-env
+families ``highway/highway``, ``highway/merge``, ``highway/roundabout`` and
+``highway/intersection``. Optional backends (highway-env, metaworld) are never imported here.
+The test families (``fake/*``) register only when ``harness.envs.fixtures`` is loaded as a
+plugin.
 
 Example::
 
@@ -17,10 +17,8 @@ Example::
 """
 
 # Imported for their side effect: each module registers its family in ENVS.
-from harness.envs import cartpole, fake, fake_entities, frozenlake  # noqa: F401
+from harness.envs import cartpole, frozenlake  # noqa: F401
 from harness.envs import highway  # noqa: F401  (highway_env itself is imported lazily)
-from harness.envs import fake_continuous  # noqa: F401
-from harness.envs import fake_faulty  # noqa: F401
 from harness.envs import metaworld  # noqa: F401
 from harness.envs.base import (
     Level,
