@@ -12,7 +12,9 @@ episodes):
 
 ``tally_dir`` makes faults countable across processes: each fault that fires first leaves a
 file ``fault-<n>`` there, and with ``max_faults`` a fault fires only while fewer than
-``max_faults`` such files exist (``crash`` once, then succeed on the retry).
+``max_faults`` such files exist (``crash`` once, then succeed on the retry). It is a relative
+path inside the run's results folder (``harness.runner.run.results_folder``), so a suite
+cannot make a run write anywhere else.
 """
 
 from __future__ import annotations
@@ -21,11 +23,11 @@ import itertools
 import os
 import signal
 import time
-from pathlib import Path
+from pathlib import PurePath, PureWindowsPath
 from typing import Any, ClassVar, Literal
 
 import gymnasium as gym
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from harness.envs.base import Level
 from harness.envs.fake import FakeCorridorConfig, FakeCorridorEnv, FakeCorridorFamily
@@ -42,8 +44,18 @@ class FaultyCorridorConfig(FakeCorridorConfig):
     fault: Fault = "none"
     fault_at_step: int = Field(0, ge=0, le=1_000_000)
     hang_s: float = Field(3600.0, gt=0.0, le=86_400.0)
-    tally_dir: str | None = Field(None, min_length=1)
+    tally_dir: str | None = Field(None, min_length=1, max_length=200)
     max_faults: int | None = Field(None, ge=1, le=1000)
+
+    @field_validator("tally_dir")
+    @classmethod
+    def _inside_the_results_folder(cls, value: str | None) -> str | None:
+        if value is not None:
+            path = PurePath(value)
+            if path.is_absolute() or PureWindowsPath(value).is_absolute() or ".." in path.parts:
+                raise ValueError("a relative path inside the results folder, without '..' "
+                                 "(e.g. \"fault-tally\")")
+        return value
 
     @model_validator(mode="after")
     def _max_faults_needs_a_tally(self) -> FaultyCorridorConfig:
@@ -88,7 +100,13 @@ def _claim_fault(config: FaultyCorridorConfig) -> bool:
     """Whether the fault may fire now; with ``tally_dir``, atomically takes one slot there."""
     if config.tally_dir is None:
         return True
-    tally = Path(config.tally_dir)
+    from harness.runner.run import results_folder
+
+    root = results_folder()
+    if root is None:
+        raise RuntimeError(f"{FAMILY_ID}: tally_dir needs a run with a results folder "
+                           "(run_suite)")
+    tally = root / config.tally_dir
     tally.mkdir(parents=True, exist_ok=True)
     for n in itertools.count():
         if config.max_faults is not None and n >= config.max_faults:

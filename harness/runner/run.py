@@ -8,6 +8,7 @@ import random
 import time
 import traceback
 from collections.abc import Callable
+from contextvars import ContextVar
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,9 @@ ATTENTION_PROBE_STATES = 256
 
 ProgressFn = Callable[[int], None]
 
+_RESULTS_FOLDER: ContextVar[Path | None] = ContextVar("results_folder", default=None)
+_ERROR_FRAMES = 8  # traceback frames kept in a failed run's error
+
 
 def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
             models_dir: Path | None = None,
@@ -80,6 +84,7 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
     curves: list[tuple[int, str, float]] = []
     arrays: dict[str, list[Any]] = {}
     checkpointer = Checkpointer(checkpoints, spec.run_id) if checkpoints is not None else None
+    folder = _RESULTS_FOLDER.set(models_dir.parent if models_dir is not None else None)
     try:
         metrics, curves, arrays = _train_and_evaluate(spec, progress, models_dir, checkpointer)
     except DivergedError as exc:
@@ -89,14 +94,24 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         if interrupt is not None:
             raise interrupt from None   # a Ctrl-C or SIGTERM stops the run, it did not fail
         status = "failed"
-        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=_ERROR_FRAMES)}"
         log.warning("run %s failed: %s", spec.describe(), exc)
+    finally:
+        _RESULTS_FOLDER.reset(folder)
     return RunRecord(
         run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
         attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
         spec_json=spec.canonical_json(), status=status, error=error, started_at=started,
         finished_at=_now(), provenance=provenance(checkpointer, spec=spec), metrics=metrics,
         curves=curves, arrays=arrays)
+
+
+def results_folder() -> Path | None:
+    """The results folder of the run in progress in this thread (where its store, models and
+    checkpoints live), or None outside :func:`run_one` or for a run without one. A component
+    that keeps files writes them only under it, so a suite never makes Bellwether write
+    anywhere else."""
+    return _RESULTS_FOLDER.get()
 
 
 def interrupt_behind(exc: BaseException) -> BaseException | None:

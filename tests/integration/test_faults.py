@@ -75,7 +75,7 @@ name = "crashes"
 split = "iid"
 train_levels = 2
 test_levels = 2
-params = {{ fault = "crash", fault_at_step = 5, tally_dir = "{tally}/always" }}
+params = {{ fault = "crash", fault_at_step = 5, tally_dir = "tally/always" }}
 
 [[env]]
 id = "fake/faulty"
@@ -83,7 +83,7 @@ name = "crashes-once"
 split = "iid"
 train_levels = 2
 test_levels = 2
-params = {{ fault = "crash", fault_at_step = 5, tally_dir = "{tally}/once", max_faults = 1 }}
+params = {{ fault = "crash", fault_at_step = 5, tally_dir = "tally/once", max_faults = 1 }}
 
 [[env]]
 id = "fake/faulty"
@@ -122,6 +122,11 @@ def rows_by_env(results: Path) -> dict[str, tuple[str, str | None]]:
     pytest.param('{ fault = "crash", max_faults = 1 }', "env[0].params",
                  "set tally_dir too", id="max-faults-without-tally"),
     pytest.param('{ hang_s = -1.0 }', "env[0].params.hang_s", "greater than 0", id="hang-s"),
+    # no suite makes a run write outside its results folder
+    pytest.param('{ tally_dir = "/tmp/elsewhere" }', "env[0].params.tally_dir",
+                 "a relative path inside the results folder", id="tally-absolute"),
+    pytest.param('{ tally_dir = "tally/../../up" }', "env[0].params.tally_dir",
+                 "without '..'", id="tally-up"),
 ])
 def test_fault_params_are_validated(params: str, path: str, allowed: str, tiny_suite: Path,
                                     capsys) -> None:  # noqa: ANN001
@@ -140,9 +145,9 @@ def test_fault_params_are_validated(params: str, path: str, allowed: str, tiny_s
 @pytest.mark.timeout(300)
 def test_each_fault_is_recorded_with_its_status_and_the_other_runs_finish(
         write_suite, tmp_path: Path, capsys) -> None:  # noqa: ANN001
-    tally = tmp_path / "tally"
-    suite = write_suite(FAULTS.format(tally=tally), "faults.toml")
+    suite = write_suite(FAULTS.format(), "faults.toml")
     results = tmp_path / "results"
+    tally = results / "tally"  # tally_dir is inside the results folder
     code, out, err = run_cli(capsys, "run", suite, "--results", results, "--workers", "2",
                              "--run-timeout-s", RUN_TIMEOUT_S, "--retries", "1")
     assert code == 1, err

@@ -75,7 +75,7 @@ name = "crashes"
 split = "iid"
 train_levels = 2
 test_levels = 2
-params = {{ fault = "crash", fault_at_step = 5, tally_dir = "{tally}/always" }}
+params = {{ fault = "crash", fault_at_step = 5, tally_dir = "tally/always" }}
 
 [[env]]
 id = "fake/faulty"
@@ -83,7 +83,7 @@ name = "crashes-once"
 split = "iid"
 train_levels = 2
 test_levels = 2
-params = {{ fault = "crash", fault_at_step = 5, tally_dir = "{tally}/once", max_faults = 1 }}
+params = {{ fault = "crash", fault_at_step = 5, tally_dir = "tally/once", max_faults = 1 }}
 
 [[env]]
 id = "fake/faulty"
@@ -97,9 +97,9 @@ params = {{ fault = "hang", fault_at_step = 5, hang_s = 120.0 }}
 
 def test_lost_workers_are_retried_as_asked_and_hung_runs_time_out(
         local_ray, corridor_suite, tmp_path: Path, capsys) -> None:  # noqa: ANN001
-    tally = tmp_path / "tally"
-    suite = corridor_suite("ray-faults", FAULTS.format(tally=tally), seeds=[0])
+    suite = corridor_suite("ray-faults", FAULTS.format(), seeds=[0])
     results = tmp_path / "results"
+    tally = results / "tally"  # tally_dir is inside the results folder
     code = main(["run", str(suite), "--results", str(results), "--executor", "ray",
                  "--retries", "2", "--run-timeout-s", str(RUN_TIMEOUT_S), "--quiet",
                  "--no-leaderboard"])
@@ -125,9 +125,9 @@ def test_lost_workers_are_retried_as_asked_and_hung_runs_time_out(
 
 def test_zero_retries_gives_up_after_one_attempt(local_ray, corridor_suite,
                                                  tmp_path: Path) -> None:  # noqa: ANN001
-    tally = tmp_path / "tally"
+    tally = tmp_path / "results" / "tally"
     specs = [s for s in expand(load_suite(corridor_suite(
-        "ray-no-retry", FAULTS.format(tally=tally), seeds=[0]))) if s.env.label == "crashes"]
+        "ray-no-retry", FAULTS.format(), seeds=[0]))) if s.env.label == "crashes"]
     with Store.in_results(tmp_path / "results") as store:
         outcome = run_suite(specs, store, executor="ray", retries=0)
     [record] = outcome.records

@@ -408,7 +408,7 @@ id = "fake/faulty"
 split = "iid"
 train_levels = 2
 test_levels = 2
-params = {{ fault = "crash", fault_at_step = 250, tally_dir = "{tally}", max_faults = 1 }}
+params = {{ fault = "crash", fault_at_step = 250, tally_dir = "tally", max_faults = 1 }}
 
 [[agent]]
 name = "dqn"
@@ -428,8 +428,7 @@ def test_a_run_whose_worker_died_resumes_from_its_checkpoint_on_the_retry(
     metrics = {}
     for every in (300, 0):
         suite = tmp_path / f"every-{every}.toml"
-        suite.write_text(CRASHES_ONCE.replace("{tally}", str(tmp_path / f"tally-{every}"))
-                         .replace("{{", "{").replace("}}", "}"))
+        suite.write_text(CRASHES_ONCE.replace("{{", "{").replace("}}", "}"))
         results = tmp_path / f"results-{every}"
         with Store.in_results(results) as store:
             outcome = run_suite(expand(load_suite(suite)), store, executor="process",
@@ -437,7 +436,7 @@ def test_a_run_whose_worker_died_resumes_from_its_checkpoint_on_the_retry(
                                 checkpoint_every=every)
         [record] = outcome.records
         assert record.status == "ok", record.error
-        assert len(list((tmp_path / f"tally-{every}").iterdir())) == 1  # it did die once
+        assert len(list((results / "tally").iterdir())) == 1  # it did die once
         resumed = record.provenance.get("resumed_from_frame")
         # checkpoints fall on the first chunk end (80 frames each) at or past 300·k
         assert resumed == (640 if every else None)
