@@ -94,7 +94,8 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         if interrupt is not None:
             raise interrupt from None   # a Ctrl-C or SIGTERM stops the run, it did not fail
         status = "failed"
-        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=_ERROR_FRAMES)}"
+        # the innermost frames: where it was raised (a plugin component's own code, say)
+        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=-_ERROR_FRAMES)}"
         log.warning("run %s failed: %s", spec.describe(), exc)
     finally:
         _RESULTS_FOLDER.reset(folder)
