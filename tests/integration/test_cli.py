@@ -414,6 +414,8 @@ def test_list_prints_every_kind_and_the_builtins(capsys) -> None:  # noqa: ANN00
     for name in ("dqn", "mlp", "gymnasium/cartpole-physics", "gymnasium/frozenlake-maps",
                  "fake/corridor"):
         assert f"  {name} " in out, name
+    # each with its provider: the test families come from the tests' plugin
+    assert any("  dqn " in line and "(bellwether " in line for line in out.splitlines())
     assert "n_step = 1" in out  # parameters with their defaults
 
 
