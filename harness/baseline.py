@@ -6,8 +6,8 @@ The pytest plugin and ``bellwether compare`` share everything here:
 - :func:`check_expectation` evaluates one ``[[expect]]`` bound over the matching runs, and
   :func:`expectation_verdict` says whether it passed, failed or could not be checked;
 - :func:`build_baseline` / :func:`write_baselines` / :func:`load_baselines` make and read a
-  baseline file, and :func:`check_provenance` refuses one made from another suite, tier or
-  set of package versions;
+  baseline file, and :func:`check_provenance` refuses one made from another suite, tier,
+  set of package versions or plugin version;
 - :func:`gate_suite` runs :func:`harness.gate.gate_cell` for every (expectation, cell).
 
 A baseline file (JSON, keys sorted, so the same runs always give the same bytes)::
@@ -17,6 +17,7 @@ A baseline file (JSON, keys sorted, so the same runs always give the same bytes)
         "suite": "<name>", "suite_hash": "<Suite.suite_hash()>", "tier": "smoke",
         "versions": {"torch": "2.14.1", ...},           # harness.suite.package_versions()
         "suite_data": {...},                            # Suite.hashed_data(), when written
+        "plugins": {"mypkg.components": "mypkg 1.2.0"}, # only when the suite uses plugins
         "cells": [{"env": ..., "agent": ..., "attack": "none", "defense": "none",
                    "metric": "return/test", "seeds": [0, 1], "values": [12.5, 13.0],
                    "run_ids": ["...", "..."]}, ...]}}}
@@ -30,8 +31,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +43,7 @@ from harness.gate import GateResult, gate_cell
 from harness.leaderboard.tables import CellKey, first_line, natural_key
 from harness.stats import STATS, stratified_bootstrap_ci
 from harness.store import Store
-from harness.suite import ExpectEntry, RunSpec, Suite, Tier, package_versions
+from harness.suite import ExpectEntry, RunSpec, Suite, Tier, package_versions, suite_plugins
 
 BASELINE_FORMAT = 1
 CI_ALPHA = 0.05
@@ -296,6 +298,7 @@ class SuiteBaseline:
     versions: Mapping[str, str | None]
     cells: tuple[BaselineCell, ...]
     suite_data: Mapping[str, Any] | None = None
+    plugins: Mapping[str, str] = field(default_factory=dict)  # source -> identity
 
     def cell(self, cell: CellKey, metric: str) -> BaselineCell | None:
         """The stored values of ``metric`` of ``cell``, or None."""
@@ -305,6 +308,7 @@ class SuiteBaseline:
         """The suite's entry of the baseline file (see the module docstring)."""
         return {"suite": self.suite, "suite_hash": self.suite_hash, "tier": self.tier,
                 "versions": dict(self.versions),
+                **({"plugins": dict(self.plugins)} if self.plugins else {}),
                 "cells": [{"env": c.env, "agent": c.agent, "attack": c.attack,
                            "defense": c.defense, "metric": c.metric, "seeds": list(c.seeds),
                            "values": list(c.values), "run_ids": list(c.run_ids)}
@@ -339,7 +343,20 @@ def build_baseline(suite: Suite, tier: Tier, runs: RunSet, *,
                 values=tuple(v.value for v in mine), run_ids=tuple(v.run_id for v in mine)))
     return SuiteBaseline(suite=suite.name, suite_hash=suite.suite_hash(), tier=tier,
                          versions=package_versions(), cells=tuple(cells),
-                         suite_data=suite.hashed_data())
+                         suite_data=suite.hashed_data(),
+                         plugins=plugin_identities(suite))
+
+
+def plugin_identities(suite: Suite) -> dict[str, str]:
+    """``source -> identity`` of the plugins whose version enters the suite's run ids."""
+    out = {}
+    for source, plugin in suite_plugins(suite).items():
+        if plugin.identity is not None:
+            # a file by its path from the suite's folder, so a baseline fits every checkout
+            name = (os.path.relpath(source, suite.file.parent) if os.path.isabs(source)
+                    else source)
+            out[name] = plugin.identity
+    return dict(sorted(out.items()))
 
 
 def write_baselines(path: str | Path, baselines: Iterable[SuiteBaseline]) -> Path:
@@ -390,7 +407,9 @@ def load_baselines(path: str | Path) -> dict[str, SuiteBaseline]:
                 run_ids=tuple(str(r) for r in c["run_ids"])) for c in entry["cells"])
             out[name] = SuiteBaseline(suite=entry["suite"], suite_hash=entry["suite_hash"],
                                       tier=entry["tier"], versions=dict(entry["versions"]),
-                                      cells=cells, suite_data=entry.get("suite_data"))
+                                      cells=cells, suite_data=entry.get("suite_data"),
+                                      plugins={str(k): str(v) for k, v in
+                                               dict(entry.get("plugins") or {}).items()})
         except (KeyError, TypeError, ValueError) as exc:
             raise BaselineError(f"{file}: suites.{name}: given a malformed entry ({exc!r}); "
                                 "allowed suite, suite_hash, tier, versions and cells with env, "
@@ -418,12 +437,13 @@ def select_baseline(baselines: Mapping[str, SuiteBaseline], suite: Suite, tier: 
 
 def check_provenance(baseline: SuiteBaseline, suite: Suite, tier: Tier,
                      path: str | Path) -> None:
-    """Refuse a baseline made from another suite file, tier or set of package versions.
+    """Refuse a baseline made from another suite file, tier, set of package versions or
+    plugin version.
 
     Raises:
         BaselineError: naming each differing field (``suite_hash``, ``tier``,
-            ``versions.<package>``) with the baseline's and the current value, and how to
-            refresh the baseline.
+            ``versions.<package>``, ``plugins.<plugin>``) with the baseline's and the current
+            value, and how to refresh the baseline.
     """
     current = {"suite_hash": suite.suite_hash(), "tier": tier}
     stored = {"suite_hash": baseline.suite_hash, "tier": baseline.tier}
@@ -431,6 +451,10 @@ def check_provenance(baseline: SuiteBaseline, suite: Suite, tier: Tier,
     for name in sorted(set(installed) | set(baseline.versions)):
         current[f"versions.{name}"] = installed.get(name)
         stored[f"versions.{name}"] = baseline.versions.get(name)
+    plugins = plugin_identities(suite)
+    for name in sorted(set(plugins) | set(baseline.plugins)):
+        current[f"plugins.{name}"] = plugins.get(name)
+        stored[f"plugins.{name}"] = baseline.plugins.get(name)
     differing = [f"suites.{suite.name}.{key}: baseline has {stored[key]!r}, now {current[key]!r}"
                  for key in current if stored[key] != current[key]]
     if stored["suite_hash"] != current["suite_hash"]:

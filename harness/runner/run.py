@@ -8,6 +8,7 @@ import random
 import time
 import traceback
 from collections.abc import Callable
+from contextvars import ContextVar
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,8 @@ from harness.critics.matching import build_critic
 from harness.envs import Split, build_split
 from harness.metrics.generalization import generalization_metrics, overestimation
 from harness.record import ATTENTION_MEAN, RunRecord
-from harness.registry import AGENTS, load_builtin_components
+from harness.plugins import ensure_plugins
+from harness.registry import AGENTS
 from harness.runner.detection import (
     SCORES_DIRNAME,
     build_monitor,
@@ -50,6 +52,9 @@ ATTENTION_PROBE_STATES = 256
 """At most this many probe states for ``attention/mean`` (a fixed, seeded set per run)."""
 
 ProgressFn = Callable[[int], None]
+
+_RESULTS_FOLDER: ContextVar[Path | None] = ContextVar("results_folder", default=None)
+_ERROR_FRAMES = 8  # traceback frames kept in a failed run's error
 
 
 def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
@@ -79,6 +84,7 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
     curves: list[tuple[int, str, float]] = []
     arrays: dict[str, list[Any]] = {}
     checkpointer = Checkpointer(checkpoints, spec.run_id) if checkpoints is not None else None
+    folder = _RESULTS_FOLDER.set(models_dir.parent if models_dir is not None else None)
     try:
         metrics, curves, arrays = _train_and_evaluate(spec, progress, models_dir, checkpointer)
     except DivergedError as exc:
@@ -88,14 +94,25 @@ def run_one(spec: RunSpec, progress: ProgressFn | None = None, *,
         if interrupt is not None:
             raise interrupt from None   # a Ctrl-C or SIGTERM stops the run, it did not fail
         status = "failed"
-        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+        # the innermost frames: where it was raised (a plugin component's own code, say)
+        error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=-_ERROR_FRAMES)}"
         log.warning("run %s failed: %s", spec.describe(), exc)
+    finally:
+        _RESULTS_FOLDER.reset(folder)
     return RunRecord(
         run_id=spec.run_id, suite=spec.suite, env=spec.env.label, agent=spec.agent.label,
         attack=spec.attack_label, defense=spec.defense_label, seed=spec.seed,
         spec_json=spec.canonical_json(), status=status, error=error, started_at=started,
-        finished_at=_now(), provenance=provenance(checkpointer), metrics=metrics, curves=curves,
-        arrays=arrays)
+        finished_at=_now(), provenance=provenance(checkpointer, spec=spec), metrics=metrics,
+        curves=curves, arrays=arrays)
+
+
+def results_folder() -> Path | None:
+    """The results folder of the run in progress in this thread (where its store, models and
+    checkpoints live), or None outside :func:`run_one` or for a run without one. A component
+    that keeps files writes them only under it, so a suite never makes Bellwether write
+    anywhere else."""
+    return _RESULTS_FOLDER.get()
 
 
 def interrupt_behind(exc: BaseException) -> BaseException | None:
@@ -133,15 +150,18 @@ def cpu_facts() -> dict[str, object]:
             "numpy": np.__version__}
 
 
-def provenance(checkpointer: Checkpointer | None = None, *,
-               numerics: bool = True) -> dict[str, object]:
+def provenance(checkpointer: Checkpointer | None = None, *, numerics: bool = True,
+               spec: RunSpec | None = None) -> dict[str, object]:
     """Versions and machine facts stored with every run, and the frame a resumed run
     resumed from. ``numerics``: this process ran the run, so its torch threads and flush
     mode are the run's; a record the driver writes for a run that returned nothing passes
-    False and gets ``recorded_by = "driver"`` instead of them."""
+    False and gets ``recorded_by = "driver"`` instead of them. A run of ``spec`` that needs
+    plugins gets ``plugins``: source -> provider (distribution and version, or source hash)."""
     facts: dict[str, object] = {
         "versions": package_versions(), "python": platform.python_version(),
         "platform": platform.platform(), "cpu": cpu_facts()}
+    if spec is not None and spec.plugins:
+        facts["plugins"] = {p.source: p.label for p in spec.plugins}
     if numerics:
         facts["torch_threads"] = torch.get_num_threads()
         facts["flush_denormal"] = denormals_flushed()
@@ -156,7 +176,7 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
                         checkpointer: Checkpointer | None
                         ) -> tuple[dict[str, float], list[tuple[int, str, float]],
                                    dict[str, list[Any]]]:
-    load_builtin_components()
+    ensure_plugins(spec.plugins)
     wall_start = time.perf_counter()
     _seed_everything(spec.seed)
     split = build_split(spec.env.id, spec.env.split, spec.env.train_levels, spec.env.test_levels,
