@@ -16,7 +16,8 @@ from pathlib import Path
 
 from harness.leaderboard.detection import detection_rows, robustness_floors, roc_curves
 from harness.leaderboard.generalization import attention_maps, level_sweeps
-from harness.leaderboard.render import render_csv, render_html, render_markdown
+from harness.leaderboard.pages import render_index_html, render_suite_html
+from harness.leaderboard.render import SUITES_DIR, render_csv, render_markdown, suite_pages
 from harness.leaderboard.tables import (
     Cell, CellKey, Leaderboard, Section, build_cells, group_sections,
 )
@@ -55,7 +56,8 @@ def build_leaderboard(store: Store) -> Leaderboard:
 
 def write_leaderboard(store: Store, out_dir: Path,
                       board: Leaderboard | None = None) -> list[Path]:
-    """Write ``leaderboard.md``, ``leaderboard.csv`` and ``index.html`` into ``out_dir``.
+    """Write ``leaderboard.md``, ``leaderboard.csv``, the front page ``index.html`` and one
+    page per suite (``suites/<suite>.html``) into ``out_dir``.
 
     Args:
         store: the results store to read.
@@ -63,17 +65,23 @@ def write_leaderboard(store: Store, out_dir: Path,
         board: ``build_leaderboard(store)`` when the caller built it already.
 
     Returns:
-        The paths written, in the order Markdown, CSV, HTML.
+        The paths written, in the order Markdown, CSV, front page, suite pages (suite order).
     """
     board = build_leaderboard(store) if board is None else board
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     outputs = [(out_dir / MARKDOWN_FILENAME, render_markdown(board)),
                (out_dir / CSV_FILENAME, render_csv(board)),
-               (out_dir / HTML_FILENAME, render_html(board))]
+               (out_dir / HTML_FILENAME, render_index_html(board))]
+    outputs += [(out_dir / page, render_suite_html(board, suite))
+                for suite, page in suite_pages(board).items()]
     for path, content in outputs:
+        path.parent.mkdir(exist_ok=True)
         # newline="" keeps "\n" on every platform, so the bytes do not depend on the OS.
         path.write_text(content, encoding="utf-8", newline="")
+    # a suite no longer in the store leaves no page behind
+    for stale in set((out_dir / SUITES_DIR).glob("*.html")) - {path for path, _ in outputs}:
+        stale.unlink()
     logger.info("wrote the leaderboard (%d cells, %d runs) to %s", len(board.cells),
                 board.runs_total, out_dir)
     return [path for path, _ in outputs]

@@ -11,11 +11,15 @@ import csv
 import html
 import io
 import math
-from collections.abc import Sequence
+import re
+from collections.abc import Mapping, Sequence
 
 from harness.leaderboard import svg
 from harness.leaderboard.detection import DETECTION_COLUMNS, DetectionRow, Floor, RocCurve
 from harness.leaderboard.generalization import AttentionMap, LevelSweep, SweepLine
+from harness.leaderboard.ranking import (
+    AT_CHANCE, auroc_at_chance, return_at_chance, with_arrow,
+)
 from harness.leaderboard.tables import (
     BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, LEARNING_CURVE, Cell, CurveBand, Leaderboard,
     Section, rate_bands,
@@ -23,6 +27,8 @@ from harness.leaderboard.tables import (
 from harness.stats import Summary
 
 TITLE = "Bellwether leaderboard"
+SUITES_DIR = "suites"
+"""The leaderboard subfolder of the suite pages."""
 CSV_COLUMNS = ("suite", "env", "agent", "attack", "defense", "metric", "n", "iqm", "ci_low",
                "ci_high", "mean", "median", "runs_ok", "runs_total")
 NO_RUNS = "No runs in the store yet; run a suite first (`bellwether run <suite.toml>`)."
@@ -107,14 +113,20 @@ def _md_key(cell: Cell) -> list[str]:
     return [md_text(cell.key.agent), md_text(cell.key.attack), md_text(cell.key.defense)]
 
 
+def chance_mark(flagged: bool) -> str:
+    """`` (at chance)`` after a flagged estimate in Markdown."""
+    return f" ({AT_CHANCE})" if flagged else ""
+
+
 def _md_section(section: Section) -> list[str]:
     """The headline table of one (suite, env), followed by its failed runs when any."""
     names = section.headline_names
     rows = [[*_md_key(cell), f"{cell.runs_ok}/{cell.runs_total}",
-             *(format_estimate(cell.metric(name)) for name in names)]
+             *(format_estimate(cell.metric(name)) + chance_mark(return_at_chance(cell, name))
+               for name in names)]
             for cell in section.cells]
     lines = [f"## {md_text(_section_title(section))}", "",
-             *md_table(["agent", "attack", "defense", "runs", *names], rows)]
+             *md_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)]
     lines += _md_security(section)
     failed = [(cell, run) for cell in section.cells for run in cell.failed]
     if failed:
@@ -133,7 +145,7 @@ def _md_security(section: Section) -> list[str]:
              *(format_estimate(cell.metric(name)) for name in names)]
             for cell in section.attacked_cells]
     return ["", "**Security** (against the matched clean run of each seed)", "",
-            *md_table(["agent", "attack", "defense", "runs", *names], rows)]
+            *md_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)]
 
 
 def _md_all_metrics(section: Section) -> list[str]:
@@ -148,7 +160,7 @@ def _md_all_metrics(section: Section) -> list[str]:
                        "median"], rows), ""]
 
 
-def _md_attention(index: int, maps: Sequence[AttentionMap]) -> list[str]:
+def _md_attention(index: int, maps: Sequence[AttentionMap], page: str) -> list[str]:
     """Where a section's attention heatmaps are, and their numbers: one row per cell and
     attended row, one column per head."""
     if not maps:
@@ -161,7 +173,7 @@ def _md_attention(index: int, maps: Sequence[AttentionMap]) -> list[str]:
             for m in maps for r, label in enumerate(m.row_labels)]
     return [f"**Attention** (`{md_text(maps[0].name)}`, mean over the ok seeds of the final "
             f"greedy policy's weights on probe states of the test levels): heatmaps in "
-            f"index.html, `#{_html_section_id(index)}`.", "",
+            f"{md_text(page)}, `#{_html_section_id(index)}`.", "",
             *md_table(["agent", "attack", "defense", "seeds", "row",
                         *(f"head {h}" for h in range(heads))], rows), ""]
 
@@ -176,13 +188,14 @@ def _sweep_cells(sweep: LevelSweep) -> list[tuple[SweepLine, list[Summary | None
             for line in sweep.lines]
 
 
-def _md_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
+def _md_level_sweeps(sweeps: Sequence[LevelSweep], pages: Mapping[str, str]) -> list[str]:
     """The metric-versus-train_levels tables, when some env sweeps ``train_levels``."""
     if not sweeps:
         return []
+    where = ", ".join(sorted({pages[sweep.suite] for sweep in sweeps}))
     lines = [f"## {md_text(LEVELS_TITLE)}", "",
              f"{ESTIMATE_HEADER} over the ok seeds at each number of training levels; plots "
-             f"in index.html, `#{LEVELS_ID}`.", ""]
+             f"in {md_text(where)}, `#{LEVELS_ID}`.", ""]
     for sweep in sweeps:
         rows = [[md_text(line.agent), md_text(line.attack), md_text(line.defense),
                  *(format_estimate(s) for s in summaries)]
@@ -209,10 +222,12 @@ def _md_detection(board: Leaderboard) -> list[str]:
     if not board.detection:
         return []
     rows = [[*(md_text(v) for v in _detection_key_cells(row)),
-             *(format_estimate(row.metric(c)) for c in DETECTION_COLUMNS)]
+             *(format_estimate(row.metric(c))
+               + chance_mark(c == "auroc" and auroc_at_chance(row.metric(c)))
+               for c in DETECTION_COLUMNS)]
             for row in board.detection]
     lines = [f"## {DETECTION_TITLE}", "", md_text(DETECTION_NOTE), "",
-             *md_table([*DETECTION_KEY_HEADER, *DETECTION_COLUMNS], rows), ""]
+             *md_table([*DETECTION_KEY_HEADER, *map(with_arrow, DETECTION_COLUMNS)], rows), ""]
     if board.floors:
         lines += ["### Robustness floors", "",
                   *md_table(FLOOR_HEADER, [[md_text(v) for v in _floor_cells(f)]
@@ -225,11 +240,12 @@ def render_markdown(board: Leaderboard) -> str:
     lines = [f"# {TITLE}", ""]
     if not board.sections:
         return "\n".join([*lines, NO_RUNS, ""])
-    lines += [_describe_counts(board), _describe_statistics(), ""]
+    lines += [_describe_counts(board), _describe_statistics(), CHANCE_NOTE, ""]
+    pages = suite_pages(board)
     for index, section in enumerate(board.sections):
         lines += _md_section(section)
-        lines += _md_attention(index, board.attention_of(section))
-    lines += _md_level_sweeps(board.level_sweeps)
+        lines += _md_attention(index, board.attention_of(section), pages[section.suite])
+    lines += _md_level_sweeps(board.level_sweeps, pages)
     lines += _md_detection(board)
     lines += ["## All metrics", ""]
     for section in board.sections:
@@ -260,20 +276,34 @@ STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2rem auto; max-width: 72rem; color: #222;
        padding: 0 1rem; }
 h1 { font-size: 1.6rem; } h2 { font-size: 1.25rem; margin-top: 2.5rem; }
-table { border-collapse: collapse; margin: 0.75rem 0; font-size: 0.85rem; }
-th, td { border: 1px solid #ddd; padding: 0.25rem 0.5rem; text-align: left; }
-th { background: #f3f3f3; }
+p, li, code, summary, h2, h3 { overflow-wrap: anywhere; }
+.scroll { overflow-x: auto; max-width: 100%; margin: 0.75rem 0; }
+table { border-collapse: separate; border-spacing: 0; font-size: 0.85rem; }
+th, td { border: 1px solid #ddd; padding: 0.25rem 0.5rem; text-align: left; background: #fff; }
+th { background: #f3f3f3; white-space: nowrap; }
+table.sortable th { cursor: pointer; }
+th[aria-sort="ascending"]::after { content: " \\25B4"; }
+th[aria-sort="descending"]::after { content: " \\25BE"; }
+th:first-child, td:first-child { position: sticky; left: 0; z-index: 1; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
 .ci { color: #777; }
+.chance { color: #7a4100; background: #fff1c2; border-radius: 3px; padding: 0 0.3rem;
+          font-size: 0.75rem; }
 tr.has-failed td { background: #fdecea; }
 .failed-runs { border-left: 4px solid #c62828; background: #fdecea; padding: 0.5rem 1rem;
                margin: 0.75rem 0; }
 .failed-runs h3 { margin: 0 0 0.25rem; font-size: 1rem; color: #c62828; }
 .status { font-weight: bold; color: #c62828; }
 .plots { display: flex; flex-wrap: wrap; gap: 1rem; }
+.grid { display: grid; grid-template-columns: repeat(auto-fill, minmax(21rem, 1fr));
+        gap: 0.75rem; }
 .note { color: #555; }
 svg { max-width: 100%; height: auto; }
 """.strip()
+
+CHANCE_NOTE = (f"{AT_CHANCE.capitalize()}: a greedy return whose CI does not lie above the "
+               f"random policy's IQM on the same levels (return/random/*), and a detector "
+               f"whose AUROC CI contains 0.5. ↑: higher is better, ↓: lower is better.")
 
 
 def _esc(value: object) -> str:
@@ -281,17 +311,23 @@ def _esc(value: object) -> str:
     return html.escape(str(value), quote=True)
 
 
-def _html_estimate(summary: Summary | None) -> str:
+def _html_estimate(summary: Summary | None, at_chance: bool = False) -> str:
+    """A number cell: ``IQM [low, high]``, its IQM as the sort key, and the chance flag."""
     if summary is None or summary.n == 0:
         return f'<td class="num">{_esc(format_estimate(summary))}</td>'
-    return (f'<td class="num">{_esc(format_number(summary.value))} <span class="ci">'
+    sort = (f' data-sort="{format_csv_number(summary.value)}"'
+            if math.isfinite(summary.value) else "")
+    flag = f' <span class="chance">{AT_CHANCE}</span>' if at_chance else ""
+    return (f'<td class="num"{sort}>{_esc(format_number(summary.value))} <span class="ci">'
             f"[{_esc(format_number(summary.ci_low))}, {_esc(format_number(summary.ci_high))}]"
-            f"</span></td>")
+            f"</span>{flag}</td>")
 
 
 def _html_table(header: Sequence[str], rows: Sequence[str]) -> list[str]:
-    return ["<table>", "<thead><tr>" + "".join(f"<th>{_esc(h)}</th>" for h in header)
-            + "</tr></thead>", "<tbody>", *rows, "</tbody>", "</table>"]
+    """A sortable table in its own horizontally scrolling box (first column sticky)."""
+    return ['<div class="scroll"><table class="sortable">',
+            "<thead><tr>" + "".join(f'<th title="click to sort">{_esc(h)}</th>' for h in header)
+            + "</tr></thead>", "<tbody>", *rows, "</tbody>", "</table></div>"]
 
 
 def _html_key(cell: Cell) -> str:
@@ -303,9 +339,10 @@ def _html_headline(section: Section) -> list[str]:
     names = section.headline_names
     rows = [('<tr class="has-failed">' if cell.runs_ok < cell.runs_total else "<tr>")
             + _html_key(cell) + f'<td class="num">{cell.runs_ok}/{cell.runs_total}</td>'
-            + "".join(_html_estimate(cell.metric(name)) for name in names) + "</tr>"
+            + "".join(_html_estimate(cell.metric(name), return_at_chance(cell, name))
+                      for name in names) + "</tr>"
             for cell in section.cells]
-    return _html_table(["agent", "attack", "defense", "runs", *names], rows)
+    return _html_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)
 
 
 def _html_security(section: Section) -> list[str]:
@@ -317,7 +354,7 @@ def _html_security(section: Section) -> list[str]:
             + "".join(_html_estimate(cell.metric(name)) for name in names) + "</tr>"
             for cell in section.attacked_cells]
     return ["<h3>Security (against the matched clean run of each seed)</h3>",
-            *_html_table(["agent", "attack", "defense", "runs", *names], rows)]
+            *_html_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)]
 
 
 def _html_failed(section: Section) -> list[str]:
@@ -346,15 +383,15 @@ def _section_plots(section: Section) -> list[str]:
     curves = [(cell.key.label, cell.curve) for cell in section.cells if cell.curve is not None]
     dumbbells = [(cell.key.label, cell.metric("return/train"), cell.metric("return/test"))
                  for cell in section.cells]
-    plots = [svg.learning_curve_chart(curves, f"Learning curves ({LEARNING_CURVE}): {title}"),
+    plots = [*svg.small_multiples(curves, f"Learning curves ({LEARNING_CURVE}): {title}"),
              svg.dumbbell_chart(dumbbells, f"Train vs test return (IQM, {CI_LEVEL:.0%} CI): "
                                            f"{title}")]
     if section.attacked_cells:
-        plots.append(svg.learning_curve_chart(
+        plots += svg.small_multiples(
             rate_bands(section), f"Test return vs poisoning rate (IQM, {CI_LEVEL:.0%} CI): "
                                  f"{title}",
             x_label="poisoned share of writes (attack/budget_written)",
-            y_label="return/test"))
+            y_label="return/test")
     return ['<div class="plots">', *plots, "</div>"]
 
 
@@ -390,9 +427,13 @@ def _html_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
     return [*out, "</section>"]
 
 
+ROC_WIDTH = 360.0
+"""Width of one ROC panel of the grid (px)."""
+
+
 def _roc_charts(curves: Sequence[RocCurve]) -> list[str]:
-    """One ROC chart per attacked cell (suite, env, agent, defense, attack), a line per
-    detector."""
+    """One small ROC chart per attacked cell (suite, env, agent, defense, attack), a line per
+    detector, with the chance diagonal; laid out as a grid."""
     groups: dict[tuple[str, ...], list[RocCurve]] = {}
     for curve in curves:
         k = curve.key
@@ -401,29 +442,33 @@ def _roc_charts(curves: Sequence[RocCurve]) -> list[str]:
     for (suite, env, agent, defense, attack), members in groups.items():
         series = [(f"{c.key.detector} ({c.runs} seeds)",
                    CurveBand(steps=c.fpr, mean=c.tpr, low=c.tpr, high=c.tpr)) for c in members]
-        title = f"ROC, seed mean: {suite} / {env} / {agent} / {attack} / defense={defense}"
+        title = f"{env} / {agent} / {attack} / defense={defense}"
         charts.append(svg.learning_curve_chart(series, title, x_label="false-positive rate",
-                                               y_label="true-positive rate"))
+                                               y_label="true-positive rate", width=ROC_WIDTH,
+                                               extent=((0.0, 1.0), (0.0, 1.0)), diagonal=True))
     return charts
 
 
-def _html_detection(board: Leaderboard) -> list[str]:
-    """The detection table, the robustness floors and the ROC curves."""
-    if not board.detection:
+def _html_detection(detection: Sequence[DetectionRow], floors: Sequence[Floor],
+                    roc: Sequence[RocCurve]) -> list[str]:
+    """The detection table, the robustness floors and the grid of ROC curves (of one suite)."""
+    if not detection:
         return []
     rows = ["<tr>" + "".join(f"<td>{_esc(v)}</td>" for v in _detection_key_cells(row))
-            + "".join(_html_estimate(row.metric(c)) for c in DETECTION_COLUMNS) + "</tr>"
-            for row in board.detection]
+            + "".join(_html_estimate(row.metric(c), c == "auroc"
+                                     and auroc_at_chance(row.metric(c)))
+                      for c in DETECTION_COLUMNS) + "</tr>"
+            for row in detection]
     out = [f'<section id="{DETECTION_ID}">', f"<h2>{_esc(DETECTION_TITLE)}</h2>",
            f'<p class="note">{_esc(DETECTION_NOTE)}</p>',
-           *_html_table([*DETECTION_KEY_HEADER, *DETECTION_COLUMNS], rows)]
-    if board.floors:
+           *_html_table([*DETECTION_KEY_HEADER, *map(with_arrow, DETECTION_COLUMNS)], rows)]
+    if floors:
         floor_rows = ["<tr>" + "".join(f"<td>{_esc(v)}</td>" for v in _floor_cells(f))
-                      + "</tr>" for f in board.floors]
+                      + "</tr>" for f in floors]
         out += ["<h3>Robustness floors</h3>", *_html_table(FLOOR_HEADER, floor_rows)]
-    if board.roc:
-        out += ["<h3>ROC curves</h3>", '<div class="plots">', *_roc_charts(board.roc),
-                "</div>"]
+    if roc:
+        out += ["<h3>ROC curves (seed mean; dashed: chance)</h3>", '<div class="grid">',
+                *_roc_charts(roc), "</div>"]
     return [*out, "</section>"]
 
 
@@ -441,26 +486,18 @@ def _html_section(index: int, section: Section,
             *_html_all_metrics(section), "</section>"]
 
 
-def render_html(board: Leaderboard) -> str:
-    """A self-contained HTML page: inline CSS and SVG, no external resources."""
-    if board.sections:
-        content = [f'<p class="note">{_esc(_describe_counts(board))} '
-                   f"{_esc(_describe_statistics())}</p>",
-                   "<nav><ul>", *(f'<li><a href="#{_html_section_id(i)}">'
-                                  f"{_esc(_section_title(s))}</a></li>"
-                                  for i, s in enumerate(board.sections)),
-                   *([f'<li><a href="#{LEVELS_ID}">{_esc(LEVELS_TITLE)}</a></li>']
-                     if board.level_sweeps else []),
-                   *([f'<li><a href="#{DETECTION_ID}">{_esc(DETECTION_TITLE)}</a></li>']
-                     if board.detection else []), "</ul></nav>"]
-        for index, section in enumerate(board.sections):
-            content += _html_section(index, section, board.attention_of(section))
-        content += _html_level_sweeps(board.level_sweeps)
-        content += _html_detection(board)
-    else:
-        content = [f'<p class="note">{_esc(NO_RUNS)}</p>']
-    return "\n".join([
-        "<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
-        '<meta name="viewport" content="width=device-width, initial-scale=1">',
-        f"<title>{_esc(TITLE)}</title>", f"<style>\n{STYLE}\n</style>", "</head>", "<body>",
-        f"<h1>{_esc(TITLE)}</h1>", *content, "</body>", "</html>", ""])
+def suite_pages(board: Leaderboard) -> dict[str, str]:
+    """Each suite's page, relative to the leaderboard folder: ``suites/<name>.html``, the
+    name made safe for a file (characters other than letters, digits, ``._-`` become ``_``;
+    a name that two suites would share gets ``-2``, ``-3``, …)."""
+    pages: dict[str, str] = {}
+    taken: set[str] = set()
+    for suite in dict.fromkeys(section.suite for section in board.sections):
+        stem = re.sub(r"[^A-Za-z0-9._-]", "_", suite).lstrip(".") or "suite"
+        name, k = stem, 1
+        while name.lower() in taken:
+            k += 1
+            name = f"{stem}-{k}"
+        taken.add(name.lower())
+        pages[suite] = f"{SUITES_DIR}/{name}.html"
+    return pages

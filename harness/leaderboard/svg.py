@@ -14,9 +14,14 @@ from collections.abc import Callable, Sequence
 from harness.leaderboard.tables import CurveBand
 from harness.stats import Summary
 
-# Tableau 10: distinguishable, colour-blind aware; cycles when a section has more cells.
+# Tableau 10: distinguishable, colour-blind aware.
 PALETTE = ("#4e79a7", "#f28e2b", "#e15759", "#76b7b2", "#59a14f",
            "#edc948", "#b07aa1", "#ff9da7", "#9c755f", "#bab0ac")
+DASHES = ("", "7 3", "2 2", "9 3 2 3", "4 4")
+"""Stroke dash patterns: series ``i`` gets colour ``i % 10`` and dash ``i // 10``, so up to
+``len(PALETTE) * len(DASHES)`` series look different."""
+PANEL_SERIES = len(PALETTE)
+"""Series per panel of a small-multiples chart: every series of a panel has its own colour."""
 FONT = 'font-family="sans-serif" font-size="11"'
 WIDTH = 640
 TITLE_X = 8
@@ -30,6 +35,27 @@ TITLE_LINE_PX = 16
 def colour(index: int) -> str:
     """The palette colour of the ``index``-th series."""
     return PALETTE[index % len(PALETTE)]
+
+
+def dash(index: int) -> str:
+    """The dash pattern of the ``index``-th series (empty: solid); with :func:`colour` the
+    first ``len(PALETTE) * len(DASHES)`` series all differ."""
+    return DASHES[(index // len(PALETTE)) % len(DASHES)]
+
+
+def stroke(index: int, width: float = 1.8) -> str:
+    """The ``stroke`` attributes of the ``index``-th series' line."""
+    pattern = dash(index)
+    return (f'stroke="{colour(index)}" stroke-width="{width:g}"'
+            + (f' stroke-dasharray="{pattern}"' if pattern else ""))
+
+
+def legend_entry(x: float, y: float, index: int, label: str) -> list[str]:
+    """A legend line sample in the series' colour and dash, with its ``label`` (class
+    ``legend-label``, so a browser test can read every legend's entries)."""
+    return [f'<line x1="{num(x)}" y1="{num(y - 4)}" x2="{num(x + 22)}" y2="{num(y - 4)}" '
+            f'{stroke(index, 2.5)}/>',
+            text(x + 28, y, label, extra=' class="legend-label"')]
 
 
 def num(value: float) -> str:
@@ -141,28 +167,45 @@ def _points(xs: Sequence[float], ys: Sequence[float]) -> str:
     return " ".join(f"{num(x)},{num(y)}" for x, y in zip(xs, ys))
 
 
+def _extent(series: Sequence[tuple[str, CurveBand]]) -> tuple[tuple[float, float],
+                                                              tuple[float, float]]:
+    """((min step, max step), (min value, max value)) over every band of ``series``."""
+    steps = [s for _, band in series for s in band.steps]
+    values = [v for _, band in series for v in (*band.low, *band.high)]
+    return (min(steps), max(steps)), (min(values), max(values))
+
+
 def learning_curve_chart(
     series: Sequence[tuple[str, CurveBand]], title: str,
     x_label: str = "environment frames", y_label: str = "episode return",
+    width: float = WIDTH, first_index: int = 0,
+    extent: tuple[tuple[float, float], tuple[float, float]] | None = None,
+    diagonal: bool = False,
 ) -> str:
-    """Mean learning curves with min-max bands across seeds, one colour per series, legend below.
+    """Mean curves with min-max bands across seeds, each series in its own colour and dash
+    (:func:`stroke`), legend below.
 
     Args:
         series: ``(label, band)`` per cell, drawn in this order.
         title: the chart title.
         x_label: x-axis caption.
         y_label: y-axis caption.
+        width: the chart width in px.
+        first_index: the style index of the first series (a panel of small multiples
+            continues its neighbours' styles).
+        extent: ``((x min, x max), (y min, y max))`` to share axes across panels; the data's
+            own extent when None.
+        diagonal: draw the line y = x (the chance line of a ROC curve).
 
     Returns:
         An SVG string; the "no data" chart when ``series`` is empty.
     """
     if not series:
         return no_data_chart(title)
-    left, right, top, bottom = 64.0, WIDTH - 16.0, 36.0, 276.0
-    steps = [s for _, band in series for s in band.steps]
-    values = [v for _, band in series for v in (*band.low, *band.high)]
-    x_low, x_high, x_ticks = nice_ticks(min(steps), max(steps))
-    y_low, y_high, y_ticks = nice_ticks(min(values), max(values))
+    left, right, top, bottom = 64.0, width - 16.0, 36.0, 276.0
+    (x_min, x_max), (y_min, y_max) = extent or _extent(series)
+    x_low, x_high, x_ticks = nice_ticks(x_min, x_max)
+    y_low, y_high, y_ticks = nice_ticks(y_min, y_max)
 
     def px(step: float) -> float:
         return scale(step, x_low, x_high, left, right)
@@ -174,23 +217,49 @@ def learning_curve_chart(
     for tick in x_ticks:
         body.append(text(px(tick), bottom + 16, tick_label(tick), anchor="middle"))
     body += axis_labels(left, top, right, bottom, x_label, y_label)
-    for index, (label, band) in enumerate(series):
+    if diagonal:
+        low, high = max(x_low, y_low), min(x_high, y_high)
+        body.append(f'<line x1="{num(px(low))}" y1="{num(py(low))}" x2="{num(px(high))}" '
+                    f'y2="{num(py(high))}" stroke="#aaa" stroke-dasharray="3 3"/>')
+    for row, (label, band) in enumerate(series):
+        index = first_index + row
         hue = colour(index)
         xs = [px(s) for s in band.steps]
         if len(xs) == 1:
             body.append(f'<circle cx="{num(xs[0])}" cy="{num(py(band.mean[0]))}" r="3" '
                         f'fill="{hue}"/>')
         else:
-            outline = _points(xs + xs[::-1], [py(v) for v in (*band.high, *band.low[::-1])])
-            body.append(f'<polygon points="{outline}" fill="{hue}" fill-opacity="0.18" '
-                        f'stroke="none"/>')
+            if band.low != band.high:
+                outline = _points(xs + xs[::-1],
+                                  [py(v) for v in (*band.high, *band.low[::-1])])
+                body.append(f'<polygon points="{outline}" fill="{hue}" fill-opacity="0.18" '
+                            f'stroke="none"/>')
             body.append(f'<polyline points="{_points(xs, [py(v) for v in band.mean])}" '
-                        f'fill="none" stroke="{hue}" stroke-width="1.8"/>')
-        legend_y = bottom + 52 + 18 * index
-        body.append(f'<rect x="{num(left)}" y="{num(legend_y - 10)}" width="12" height="12" '
-                    f'fill="{hue}"/>')
-        body.append(text(left + 18, legend_y, label))
-    return frame(WIDTH, bottom + 52 + 18 * len(series), title, body)
+                        f'fill="none" {stroke(index)}/>')
+        body += legend_entry(left, bottom + 52 + 18 * row, index, label)
+    return frame(width, bottom + 52 + 18 * len(series), title, body)
+
+
+def small_multiples(
+    series: Sequence[tuple[str, CurveBand]], title: str, x_label: str = "environment frames",
+    y_label: str = "episode return", per_panel: int = PANEL_SERIES,
+) -> list[str]:
+    """:func:`learning_curve_chart` panels of at most ``per_panel`` series each, on shared
+    axes, the styles continuing from panel to panel (so no two series of the figure share a
+    colour and dash up to ``len(PALETTE) * len(DASHES)`` series).
+
+    Returns:
+        One SVG string per panel, titled ``title`` (plus ``(panel k of n)`` when split); the
+        "no data" chart when ``series`` is empty.
+    """
+    if not series:
+        return [no_data_chart(title)]
+    extent = _extent(series)
+    chunks = [series[i:i + per_panel] for i in range(0, len(series), per_panel)]
+    return [learning_curve_chart(
+        chunk, title if len(chunks) == 1 else f"{title} (panel {k + 1} of {len(chunks)})",
+        x_label=x_label, y_label=y_label, first_index=k * per_panel, extent=extent)
+        for k, chunk in enumerate(chunks)]
 
 
 def _whisker(summary: Summary, y: float, px: Callable[[float], float], hue: str) -> list[str]:
@@ -236,9 +305,9 @@ def dumbbell_chart(
 
     hues = (PALETTE[0], PALETTE[2])
     body = [f'<circle cx="{num(left + 5)}" cy="32" r="4.5" fill="{hues[0]}"/>',
-            text(left + 14, 36, names[0]),
+            text(left + 14, 36, names[0], extra=' class="legend-label"'),
             f'<rect x="{num(left + 130)}" y="28" width="8" height="8" fill="{hues[1]}"/>',
-            text(left + 144, 36, names[1])]
+            text(left + 144, 36, names[1], extra=' class="legend-label"')]
     for tick in x_ticks:
         body.append(f'<line x1="{num(px(tick))}" y1="{num(top)}" x2="{num(px(tick))}" '
                     f'y2="{num(bottom)}" stroke="#e5e5e5"/>')
@@ -371,8 +440,7 @@ def level_sweep_chart(
         hue = colour(index)
         if len(points) > 1:
             xy = _points([px(k) for k, _ in points], [py(s.value) for _, s in points])
-            body.append(f'<polyline points="{xy}" fill="none" stroke="{hue}" '
-                        f'stroke-width="1.8"/>')
+            body.append(f'<polyline points="{xy}" fill="none" {stroke(index)}/>')
         for k, s in points:
             x = px(k)
             if math.isfinite(s.ci_low) and math.isfinite(s.ci_high):
@@ -382,8 +450,5 @@ def level_sweep_chart(
                 body.extend(f'<line x1="{num(x - 3)}" y1="{num(y)}" x2="{num(x + 3)}" '
                             f'y2="{num(y)}" stroke="{hue}" stroke-width="1.5"/>' for y in (y0, y1))
             body.append(f'<circle cx="{num(x)}" cy="{num(py(s.value))}" r="3.5" fill="{hue}"/>')
-        legend_y = bottom + 52 + 18 * index
-        body.append(f'<rect x="{num(left)}" y="{num(legend_y - 10)}" width="12" height="12" '
-                    f'fill="{hue}"/>')
-        body.append(text(left + 18, legend_y, label))
+        body += legend_entry(left, bottom + 52 + 18 * index, index, label)
     return frame(WIDTH, bottom + 52 + 18 * len(drawn), title, body)

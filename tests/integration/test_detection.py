@@ -256,7 +256,8 @@ def test_defenses_train_differently_and_get_cpr_and_recovery(defended) -> None: 
 
 def test_leaderboard_has_detection_rows_roc_curves_and_floors(finished, defended) -> None:  # noqa: ANN001
     from harness.leaderboard import build_leaderboard
-    from harness.leaderboard.render import render_html, render_markdown
+    from harness.leaderboard.pages import render_suite_html
+    from harness.leaderboard.render import render_markdown
 
     specs, results = finished
     with Store.in_results(results, create=False) as store:
@@ -278,9 +279,11 @@ def test_leaderboard_has_detection_rows_roc_curves_and_floors(finished, defended
         floor = floors[(label, "auroc")]
         worst = min(metrics[s.run_id][f"detect/{label}/auroc"] for s in attacked)
         assert floor.value == pytest.approx(worst) and floor.families == 2
-    markdown, page = render_markdown(board), render_html(board)
+    (suite,) = {row.key.suite for row in board.detection}
+    markdown, page = render_markdown(board), render_suite_html(board, suite)
     assert "## Detectors" in markdown and "### Robustness floors" in markdown
-    assert page.split('id="detectors"')[1].count("<svg") == 2     # one ROC chart per attack
+    roc = page.split('id="detectors"')[1].split('<div class="grid">')[1]
+    assert roc.count("<svg") == 2     # one ROC chart per attack, in the grid
     _, defended_results = defended
     with Store.in_results(defended_results, create=False) as store:
         defended_board = build_leaderboard(store)

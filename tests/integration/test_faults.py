@@ -163,7 +163,8 @@ def test_each_fault_is_recorded_with_its_status_and_the_other_runs_finish(
     assert sorted(p.name for p in (tally / "always").iterdir()) == ["fault-0", "fault-1"]
     assert sorted(p.name for p in (tally / "once").iterdir()) == ["fault-0"]
     assert "6 runs: 1 diverged, 3 failed (1 timed out), 2 ok" in out
-    page = (results / "leaderboard" / "index.html").read_text(encoding="utf-8")
+    page = "\n".join(p.read_text(encoding="utf-8")
+                      for p in (results / "leaderboard" / "suites").glob("*.html"))
     assert TIMEOUT_PREFIX in page and "injected fault" in page
 
 
@@ -473,8 +474,10 @@ def test_strings_from_a_suite_are_escaped_in_every_part_of_the_html(tmp_path: Pa
                 curves=[(100, "train/episode_return", 0.5), (200, "train/episode_return", 1.0)]))
         paths = write_leaderboard(store, tmp_path / "board")
     files = {p.name: p.read_text(encoding="utf-8") for p in paths}
-    page = files["index.html"]
-    assert "<script" not in page.lower()
+    assert [p.parent.name for p in paths[3:]] == ["suites"]       # one page for the one suite
+    assert files["index.html"].lower().count("<script") == 1      # the page's sorting script
+    page = paths[3].read_text(encoding="utf-8")
+    assert page.lower().count("<script") == 1
     assert "&lt;script&gt;alert(&quot;x&quot;)&lt;/script&gt;" in page
     assert page.count("&lt;script&gt;") >= 6  # suite, env, agent, attack, defense, error, ...
     assert "<script" not in files["leaderboard.md"].lower()

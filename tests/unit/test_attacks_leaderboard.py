@@ -49,7 +49,7 @@ def test_rate_bands_start_at_the_clean_cell_and_sort_by_rate(store: Store) -> No
 
 def test_security_table_and_plot_are_rendered(store: Store, tmp_path: Path) -> None:
     paths = write_leaderboard(store, tmp_path / "board")
-    markdown, _, page = (p.read_text(encoding="utf-8") for p in paths)
+    markdown, _, _, page = (p.read_text(encoding="utf-8") for p in paths)
     security = markdown.split("**Security**")[1].split("## ")[0]
     assert "| attack/impact | attack/brr |" in security
     rows = [line for line in security.splitlines() if line.startswith("| dqn |")]
@@ -63,5 +63,5 @@ def test_clean_only_sections_have_no_security_table(tmp_path: Path) -> None:
     with Store.in_results(tmp_path / "results") as results:
         results.write_record(record("none", 0, {"return/test": 1.0}))
         paths = write_leaderboard(results, tmp_path / "board")
-    markdown, _, page = (p.read_text(encoding="utf-8") for p in paths)
+    markdown, _, _, page = (p.read_text(encoding="utf-8") for p in paths)
     assert "**Security**" not in markdown and "poisoning rate" not in page

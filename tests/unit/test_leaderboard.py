@@ -14,11 +14,14 @@ import pytest
 
 from harness.leaderboard import build_leaderboard, write_leaderboard
 from harness.leaderboard.svg import TITLE_CHAR_PX, TITLE_X, frame, nice_ticks, title_lines
-from harness.leaderboard.tables import curve_band
+from harness.leaderboard.render import suite_pages
+from harness.leaderboard.tables import Leaderboard, Section, curve_band
 from harness.record import RunRecord
 from harness.store import Store
 
 SUITE, ENV = "demo", "fake/chain"
+PAGE = f"suites/{SUITE}.html"
+"""The suite page of SUITE, relative to the leaderboard folder."""
 EVIL = "evil<script>alert(1)</script>"
 HEADER = ["suite", "env", "agent", "attack", "defense", "metric", "n", "iqm", "ci_low",
           "ci_high", "mean", "median", "runs_ok", "runs_total"]
@@ -51,14 +54,44 @@ def store(tmp_path: Path) -> Iterator[Store]:
 
 
 def written(store: Store, out_dir: Path) -> dict[str, str]:
-    return {path.name: path.read_text(encoding="utf-8")
+    """The files written, by their path relative to ``out_dir`` (``suites/demo.html``)."""
+    return {path.relative_to(out_dir).as_posix(): path.read_text(encoding="utf-8")
             for path in write_leaderboard(store, out_dir)}
 
 
-def test_writes_the_three_files_into_a_new_folder(store: Store, tmp_path: Path) -> None:
-    paths = write_leaderboard(store, tmp_path / "out" / "leaderboard")
-    assert [p.name for p in paths] == ["leaderboard.md", "leaderboard.csv", "index.html"]
+def test_writes_the_files_and_a_page_per_suite_into_a_new_folder(
+        store: Store, tmp_path: Path) -> None:
+    out = tmp_path / "out" / "leaderboard"
+    paths = write_leaderboard(store, out)
+    assert [p.relative_to(out).as_posix() for p in paths] == [
+        "leaderboard.md", "leaderboard.csv", "index.html", PAGE]
     assert all(p.is_file() and p.stat().st_size > 0 for p in paths)
+
+
+def test_front_page_ranks_each_suite_and_links_its_page(store: Store, tmp_path: Path) -> None:
+    files = written(store, tmp_path / "out")
+    front = files["index.html"]
+    assert f'<a href="{PAGE}">' in front and "return/test ↑" in front
+    ranks = re.findall(r'<td class="num">(\d)</td><td>fake/chain</td><td>([^<]*)</td>', front)
+    assert ranks == [("1", "dqn-a"), ("2", html.escape(EVIL))]   # 6 > 0.5
+    assert '<a href="../index.html">' in files[PAGE]
+
+
+def test_a_suite_no_longer_in_the_store_leaves_no_page(store: Store, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    stale = out / "suites" / "gone.html"
+    stale.parent.mkdir(parents=True)
+    stale.write_text("old", encoding="utf-8")
+    write_leaderboard(store, out)
+    assert not stale.exists() and (out / PAGE).is_file()
+
+
+def test_suite_names_become_distinct_safe_file_names() -> None:
+    sections = tuple(Section(suite=name, env="e", cells=()) for name in
+                     ("a/b", "a_b", "..x", "A_B"))
+    pages = suite_pages(Leaderboard(sections=sections))
+    assert pages == {"a/b": "suites/a_b.html", "a_b": "suites/a_b-2.html",
+                     "..x": "suites/x.html", "A_B": "suites/A_B-3.html"}
 
 
 def test_markdown_and_csv_hold_the_exact_iqm(store: Store, tmp_path: Path) -> None:
@@ -77,7 +110,7 @@ def test_markdown_and_csv_hold_the_exact_iqm(store: Store, tmp_path: Path) -> No
 
 def test_failed_run_is_listed_with_seed_and_error(store: Store, tmp_path: Path) -> None:
     files = written(store, tmp_path / "out")
-    markdown, page = files["leaderboard.md"], files["index.html"]
+    markdown, page = files["leaderboard.md"], files[PAGE]
     assert "2/3" in markdown and "**Failed runs**" in markdown
     assert "seed 2: **failed**: RuntimeError: boom at step 7" in markdown
     assert "seed 2:" in page and "RuntimeError: boom at step 7" in page
@@ -87,9 +120,9 @@ def test_failed_run_is_listed_with_seed_and_error(store: Store, tmp_path: Path) 
 
 def test_user_strings_are_escaped(store: Store, tmp_path: Path) -> None:
     files = written(store, tmp_path / "out")
-    page = files["index.html"]
-    assert "<script" not in page
-    assert "evil&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    for page in (files["index.html"], files[PAGE]):
+        assert page.count("<script") == 1   # the page's own sorting script
+        assert EVIL not in page and "evil&lt;script&gt;alert(1)&lt;/script&gt;" in page
     assert "<script" not in files["leaderboard.md"]
     assert EVIL in files["leaderboard.csv"]
 
@@ -102,13 +135,13 @@ def test_same_store_gives_byte_identical_files(store: Store, tmp_path: Path) -> 
 
 def test_every_metric_shows_including_unknown_names(store: Store, tmp_path: Path) -> None:
     files = written(store, tmp_path / "out")
-    for text in files.values():
-        assert "detect/td_residual/auroc" in text
+    for name in ("leaderboard.md", "leaderboard.csv", PAGE):
+        assert "detect/td_residual/auroc" in files[name]
     assert "## All metrics" in files["leaderboard.md"]
 
 
 def test_html_is_self_contained_with_inline_plots(store: Store, tmp_path: Path) -> None:
-    page = written(store, tmp_path / "out")["index.html"]
+    page = written(store, tmp_path / "out")[PAGE]
     assert "<style>" in page and page.count("<svg ") == 2
     assert "<polyline" in page and "<circle" in page
     for external in ("<link", "src=", "@import", "url("):
@@ -141,7 +174,7 @@ def test_every_visible_title_line_fits_its_chart(tmp_path: Path) -> None:
             store.write_record(dataclasses.replace(
                 record("dqn-with-a-long-regularizer-name", seed,
                        {"return/train": 10.0 + seed, "return/test": 5.0}), env=long_env))
-        page = written(store, tmp_path / "out")["index.html"]
+        page = written(store, tmp_path / "out")[PAGE]
     charts = re.findall(r'<svg [^>]*width="([\d.]+)".*?</svg>', page, flags=re.S)
     assert len(charts) == 2
     for chart in re.finditer(r'<svg [^>]*width="([\d.]+)"(.*?)</svg>', page, flags=re.S):
@@ -154,7 +187,7 @@ def test_every_visible_title_line_fits_its_chart(tmp_path: Path) -> None:
 def test_missing_curves_and_returns_say_no_data(tmp_path: Path) -> None:
     with Store.in_results(tmp_path / "results") as store:
         store.write_record(record("dqn-a", 0, {}, status="diverged"))
-        page = written(store, tmp_path / "out")["index.html"]
+        page = written(store, tmp_path / "out")[PAGE]
     assert page.count("no data") == 2
     assert "(no error text)" in page
 

@@ -73,7 +73,12 @@ def store(tmp_path: Path) -> Iterator[Store]:
 
 
 def written(store: Store, out_dir: Path) -> dict[str, str]:
-    return {p.name: p.read_text(encoding="utf-8") for p in write_leaderboard(store, out_dir)}
+    """The files written by name, and ``pages``: every HTML page (front and suite pages)."""
+    paths = write_leaderboard(store, out_dir)
+    files = {p.name: p.read_text(encoding="utf-8") for p in paths}
+    files["pages"] = "\n".join(p.read_text(encoding="utf-8") for p in paths
+                                if p.suffix == ".html")
+    return files
 
 
 # -- store ----------------------------------------------------------------------------------
@@ -152,9 +157,9 @@ def test_attention_is_the_mean_over_ok_seeds_with_row_labels(store: Store) -> No
 
 def test_heatmap_and_attention_table_appear(store: Store, tmp_path: Path) -> None:
     files = written(store, tmp_path / "out")
-    markdown, page = files["leaderboard.md"], files["index.html"]
+    markdown, page = files["leaderboard.md"], files["pages"]
     assert "**Attention** (`attention/mean`" in markdown
-    assert "heatmaps in index.html, `#section-" in markdown
+    assert "heatmaps in suites/gen.html, `#section-" in markdown
     assert "| agent | attack | defense | seeds | row | head 0 | head 1 |" in markdown
     assert "| dqn-ego | none | none | 2 | row 0 (ego) | 0.6 | 0.5 |" in markdown
     assert "| dqn-ego | none | none | 2 | row 1 | 0.15 | 0.5 |" in markdown
@@ -175,7 +180,7 @@ def test_cells_without_arrays_get_no_heatmap(tmp_path: Path) -> None:
         db.write_record(record(EGO, "e", 0, spec=spec_json(4, "mlp"), metrics={"gap": 1.0}))
         files = written(db, tmp_path / "out")
     assert "**Attention**" not in files["leaderboard.md"]
-    assert "mean attention weight" not in files["index.html"]
+    assert "mean attention weight" not in files["pages"]
 
 
 # -- leaderboard: gap versus train_levels ---------------------------------------------------
@@ -198,7 +203,7 @@ def test_level_sweeps_group_by_spec_and_hold_the_exact_iqm(store: Store) -> None
 
 def test_gap_vs_levels_table_and_log_scaled_plot_appear(store: Store, tmp_path: Path) -> None:
     files = written(store, tmp_path / "out")
-    markdown, page = files["leaderboard.md"], files["index.html"]
+    markdown, page = files["leaderboard.md"], files["pages"]
     assert "## Generalization vs number of training levels" in markdown
     assert "### gen / fake/corridor / iid: gap" in markdown
     assert ("| agent | attack | defense | train_levels=4 | train_levels=16 | train_levels=64 |"
@@ -228,7 +233,7 @@ def test_no_sweep_without_two_train_levels(tmp_path: Path) -> None:
         files = written(db, tmp_path / "out")
     assert board.level_sweeps == ()
     assert "Generalization vs number" not in files["leaderboard.md"]
-    assert 'id="train-levels"' not in files["index.html"]
+    assert 'id="train-levels"' not in files["pages"]
 
 
 def test_same_store_gives_byte_identical_files(store: Store, tmp_path: Path) -> None:
