@@ -58,7 +58,14 @@ class BaselineError(ValueError):
 
 @dataclass(frozen=True, order=True)
 class RunValue:
-    """One run's value of one metric."""
+    """One run's value of one metric (what :meth:`RunSet.values` returns, one per run).
+
+    Attributes:
+        cell: the run's leaderboard cell (suite, env, agent, attack, defense labels).
+        seed: the run's seed.
+        run_id: the run's id in the store.
+        value: the metric's value; NaN when the run did not record the metric.
+    """
 
     cell: CellKey
     seed: int
@@ -108,12 +115,22 @@ class RunSet:
                              + (f": {error}" if error else ""))
         return lines
 
-    def values(self, metric: str, where: Mapping[str, str]) -> list[RunValue]:
-        """Values of ``metric`` of the ok runs matching ``where``, sorted by (cell, seed)."""
+    def values(self, metric: str, where: Mapping[str, str] | None = None) -> list[RunValue]:
+        """Values of ``metric`` of the ok runs matching ``where`` (every run when None), as
+        :class:`RunValue` objects (cell, seed, run id, value), sorted by (cell, seed); a run
+        without the metric gives NaN. :meth:`floats` gives the bare numbers."""
         out = [RunValue(cell=self.cell_of(s), seed=s.seed, run_id=s.run_id,
                         value=float(self.metrics.get(s.run_id, {}).get(metric, math.nan)))
-               for s in self.matching(where) if self.status.get(s.run_id) == "ok"]
+               for s in self.matching(where or {}) if self.status.get(s.run_id) == "ok"]
         return sorted(out)
+
+    def floats(self, metric: str, where: Mapping[str, str] | None = None, *,
+               finite: bool = False) -> list[float]:
+        """``[v.value for v in values(metric, where)]``: the numbers alone, in the same
+        (cell, seed) order; with ``finite=True`` without the NaNs of runs that lack the
+        metric (and any infinite value)."""
+        numbers = [v.value for v in self.values(metric, where)]
+        return [x for x in numbers if math.isfinite(x)] if finite else numbers
 
 
 def collect_runs(specs: Sequence[RunSpec], store: Store) -> RunSet:

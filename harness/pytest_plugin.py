@@ -11,7 +11,13 @@ content hashes, so ``run_suite`` skips finished ones). Items of the ``full`` tie
 
 Hand-written tests use the fixtures ``bellwether_run(spec_or_suite)`` (runs a RunSpec, a Suite
 or a suite path at the session's tier and returns a :class:`harness.baseline.RunSet`) and
-``bellwether_store`` (the session's :class:`harness.store.Store`).
+``bellwether_store`` (the session's :class:`harness.store.Store`). ``RunSet.values(metric,
+where)`` returns :class:`harness.baseline.RunValue` objects (``.cell``, ``.seed``,
+``.run_id``, ``.value``), not floats; ``RunSet.floats(metric, where)`` returns the floats::
+
+    def test_dqn_learns(bellwether_run):
+        runs = bellwether_run("suites/quickstart.toml", tier="smoke")
+        assert min(runs.floats("success/train", {"agent": "dqn"})) > 0.5
 """
 
 from __future__ import annotations
@@ -333,7 +339,9 @@ class GateItem(_BellwetherItem):
 
 @pytest.fixture(scope="session")
 def bellwether_store(pytestconfig: pytest.Config) -> Store:
-    """The session's results store (``--bellwether-results``, default ``results/``)."""
+    """The session's results store (``--bellwether-results``, default ``results/``): a
+    :class:`harness.store.Store`, e.g. ``runs()`` (list of row dicts) and ``metrics()`` (run id
+    -> metric -> float)."""
     return _state(pytestconfig).store
 
 
@@ -342,7 +350,15 @@ def bellwether_run(pytestconfig: pytest.Config
                    ) -> Callable[..., RunSet]:
     """``bellwether_run(spec_or_suite, tier=None) -> RunSet``: run a RunSpec, a Suite or a suite
     file (at ``--bellwether-tier`` unless ``tier`` is given) into the session's store, reusing
-    finished runs, and return their stored status and metrics."""
+    finished runs, and return their stored status and metrics.
+
+    The fixture's value is that function. Its :class:`harness.baseline.RunSet` has
+    ``status`` (run id -> ``ok`` | ``failed`` | ``diverged``), ``errors``, ``metrics`` (run id
+    -> metric -> float), ``values(metric, where=None)`` -> list of
+    :class:`harness.baseline.RunValue` (``cell``, ``seed``, ``run_id``, ``value``) of the ok
+    runs, and ``floats(metric, where=None, finite=False)`` -> list of float in the same order.
+    ``where`` maps ``env``/``agent``/``attack``/``defense`` to labels.
+    """
     return _state(pytestconfig).run_target
 
 

@@ -52,3 +52,16 @@ def test_an_iqm_equal_to_the_bound_up_to_rounding_meets_it(bounds: dict[str, flo
     assert result.value < 0.8
     assert result.passed is passed
     assert ("ok" if passed else "FAILED") in result.describe().splitlines()[0]
+
+
+def test_floats_are_the_values_numbers_in_the_same_order() -> None:
+    runs = _runs({0: 0.5, 1: math.nan, 2: 0.25})
+    values = runs.values("success/train", {"agent": "dqn"})
+    assert [(v.seed, type(v).__name__) for v in values] == [(0, "RunValue"), (1, "RunValue"),
+                                                            (2, "RunValue")]
+    floats = runs.floats("success/train", {"agent": "dqn"})
+    assert floats[0::2] == [0.5, 0.25] and math.isnan(floats[1])
+    assert all(type(x) is float for x in floats)
+    assert runs.floats("success/train", {"agent": "dqn"}, finite=True) == [0.5, 0.25]
+    assert runs.floats("success/train") == floats          # every run: only dqn's are ok
+    assert runs.floats("success/train", {"agent": "no-such-agent"}) == []
