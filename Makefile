@@ -43,9 +43,15 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -e ".[$(EXTRAS)]" "torch==$(TORCH_VERSION)"
 	touch $@
 
+# The demo's store and leaderboard go to their own git-ignored folder, never over the
+# published results/leaderboard/.
+DEMO_RESULTS ?= results/demo
+
 demo: install
-	$(BIN)/bellwether run suites/quickstart.toml --results results
-	@echo "leaderboard: results/leaderboard/index.html (also leaderboard.md, leaderboard.csv)"
+	$(BIN)/bellwether run suites/quickstart.toml --results $(DEMO_RESULTS)
+	@echo "demo leaderboard: $(DEMO_RESULTS)/leaderboard/index.html (a page per suite in" \
+		"$(DEMO_RESULTS)/leaderboard/suites/; also leaderboard.md, leaderboard.csv);" \
+		"store: $(DEMO_RESULTS)/bellwether.sqlite"
 
 test: install
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
@@ -80,5 +86,5 @@ check-tables: install
 	echo "check-tables: results/leaderboard/ and results/FINDINGS.md are the store's"
 
 clean-results:
-	rm -rf results/bellwether.sqlite* results/leaderboard
+	rm -rf results/bellwether.sqlite* results/leaderboard $(DEMO_RESULTS)
 	git checkout -- results/leaderboard 2>/dev/null || true
