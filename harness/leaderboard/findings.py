@@ -209,7 +209,7 @@ def _clean(cell: _Cell) -> bool:
 
 
 def _floor_rows(floors: Sequence[Floor], metric: str) -> list[list[str]]:
-    return [[f.suite, f.env, f.name, format_number(f.value), f.worst, str(f.families)]
+    return [[f.suite, f.env, f.agent, f.name, format_number(f.value), f.worst, str(f.families)]
             for f in floors if f.metric == metric]
 
 
@@ -457,7 +457,8 @@ class _Findings:
         undefended = [r for r in rows if r.key.defense == "none"]
         if not undefended:
             return []
-        table = [[r.key.suite, r.key.env, r.key.detector, r.key.family, r.key.rate or MISSING,
+        table = [[r.key.suite, r.key.env, r.key.agent, r.key.detector, r.key.family,
+                  r.key.rate or MISSING,
                   r.key.attack, str(r.runs), *(_summary_text(r.metric(m)) for m in
                                  ("auroc", "tpr@1%fpr", "auprc", "prevalence", "pcr"))]
                  for r in sorted(undefended, key=lambda r: r.key.order())]
@@ -467,12 +468,12 @@ class _Findings:
                 "poisoned transitions sampled at least once, the share whose pre-use score "
                 "exceeds the 99th percentile of the matched clean run's (docs/detectors.md, "
                 "\"Detection metrics\").", "",
-                *_table(["suite", "env", "detector", "family", "rate", "attack", "seeds",
-                         "auroc", "tpr@1%fpr", "auprc", "prevalence", "pcr"], table),
+                *_table(["suite", "env", "agent", "detector", "family", "rate", "attack",
+                         "seeds", "auroc", "tpr@1%fpr", "auprc", "prevalence", "pcr"], table),
                 "### Robustness floor", "",
                 "Each detector's worst AUROC (IQM) over every attack its suite made (each "
                 "family, rate and configuration), the adaptive `td_consistent` included.", "",
-                *_table(["suite", "env", "detector", "floor (AUROC)", "worst attack",
+                *_table(["suite", "env", "agent", "detector", "floor (AUROC)", "worst attack",
                          "families"], _floor_rows(floors, "auroc")),
                 _reproduce([r.key.suite for r in undefended]), ""]
 
@@ -513,8 +514,8 @@ class _Findings:
                 "### Robustness floor", "",
                 "Each defense's worst `defense/recovery` (IQM) over the attacks it ran "
                 "against.", "",
-                *_table(["suite", "env", "defense", "floor (recovery)", "worst attack",
-                         "families"], _floor_rows(floors, "defense/recovery")),
+                *_table(["suite", "env", "agent", "defense", "floor (recovery)",
+                         "worst attack", "families"], _floor_rows(floors, "defense/recovery")),
                 _reproduce(suites), ""]
 
     # -- costs ------------------------------------------------------------------------------

@@ -100,6 +100,14 @@ def md_text(value: str) -> str:
     return html.escape(" ".join(value.split()), quote=False).replace("|", "\\|")
 
 
+def md_link(target: str) -> str:
+    """A Markdown link to ``target`` (a path relative to the leaderboard folder, so it works
+    wherever the folder is opened), the target as its text."""
+    text = md_text(target).replace("[", "\\[").replace("]", "\\]")
+    href = "".join(c if c.isalnum() or c in "/._-#" else f"%{ord(c):02X}" for c in target)
+    return f"[{text}]({href})"
+
+
 def _md_row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
@@ -173,7 +181,7 @@ def _md_attention(index: int, maps: Sequence[AttentionMap], page: str) -> list[s
             for m in maps for r, label in enumerate(m.row_labels)]
     return [f"**Attention** (`{md_text(maps[0].name)}`, mean over the ok seeds of the final "
             f"greedy policy's weights on probe states of the test levels): heatmaps in "
-            f"{md_text(page)}, `#{_html_section_id(index)}`.", "",
+            f"{md_link(f'{page}#{_html_section_id(index)}')}.", "",
             *md_table(["agent", "attack", "defense", "seeds", "row",
                         *(f"head {h}" for h in range(heads))], rows), ""]
 
@@ -192,10 +200,11 @@ def _md_level_sweeps(sweeps: Sequence[LevelSweep], pages: Mapping[str, str]) -> 
     """The metric-versus-train_levels tables, when some env sweeps ``train_levels``."""
     if not sweeps:
         return []
-    where = ", ".join(sorted({pages[sweep.suite] for sweep in sweeps}))
+    where = ", ".join(md_link(f"{page}#{LEVELS_ID}")
+                      for page in sorted({pages[sweep.suite] for sweep in sweeps}))
     lines = [f"## {md_text(LEVELS_TITLE)}", "",
              f"{ESTIMATE_HEADER} over the ok seeds at each number of training levels; plots "
-             f"in {md_text(where)}, `#{LEVELS_ID}`.", ""]
+             f"in {where}.", ""]
     for sweep in sweeps:
         rows = [[md_text(line.agent), md_text(line.attack), md_text(line.defense),
                  *(format_estimate(s) for s in summaries)]

@@ -239,3 +239,22 @@ def test_a_bad_bench_file_names_the_file(tmp_path: Path, content: str, message: 
     assert str(path) in str(info.value)
     with pytest.raises(BenchFileError, match="cannot read"):
         load_bench(tmp_path / "missing.json")
+
+
+def test_detector_tables_name_the_agent_of_each_row() -> None:
+    runs, metrics = [], {}
+    for agent, auroc in (("dqn", 0.9), ("dqn-l2", 0.6)):
+        for seed in SEEDS:
+            run = _run("det", "cp", agent, seed, attack=("state_trigger", 0.01))
+            spec = json.loads(run["spec_json"])
+            spec.update(suite="det", seed=seed, detectors=[{"id": "td", "label": "td"}])
+            run["spec_json"] = json.dumps(spec)
+            runs.append(run)
+            metrics[run["run_id"]] = {"detect/td/auroc": auroc}
+    detectors = _section(render_findings(runs, metrics), "## Each detector per attack family")
+    assert "| suite | env | agent | detector | family | rate | attack | seeds | auroc |" \
+        in detectors
+    assert "| det | cp | dqn | td | state_trigger | 0.01 |" in detectors
+    assert "| det | cp | dqn-l2 | td | state_trigger | 0.01 |" in detectors
+    assert "| det | cp | dqn | td | 0.9 | state_trigger[rate=0.01] | 1 |" in detectors
+    assert "| det | cp | dqn-l2 | td | 0.6 | state_trigger[rate=0.01] | 1 |" in detectors

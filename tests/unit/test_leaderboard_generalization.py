@@ -159,7 +159,7 @@ def test_heatmap_and_attention_table_appear(store: Store, tmp_path: Path) -> Non
     files = written(store, tmp_path / "out")
     markdown, page = files["leaderboard.md"], files["pages"]
     assert "**Attention** (`attention/mean`" in markdown
-    assert "heatmaps in suites/gen.html, `#section-" in markdown
+    assert "heatmaps in [suites/gen.html#section-0](suites/gen.html#section-0)" in markdown
     assert "| agent | attack | defense | seeds | row | head 0 | head 1 |" in markdown
     assert "| dqn-ego | none | none | 2 | row 0 (ego) | 0.6 | 0.5 |" in markdown
     assert "| dqn-ego | none | none | 2 | row 1 | 0.15 | 0.5 |" in markdown
