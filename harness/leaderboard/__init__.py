@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from harness.leaderboard.aggregates import suite_aggregates
 from harness.leaderboard.detection import detection_rows, robustness_floors, roc_curves
 from harness.leaderboard.generalization import attention_maps, level_sweeps
 from harness.leaderboard.pages import render_index_html, render_suite_html
@@ -51,7 +52,8 @@ def build_leaderboard(store: Store) -> Leaderboard:
                        attention=attention_maps(runs, arrays),
                        level_sweeps=level_sweeps(runs, metrics),
                        detection=detection, roc=roc_curves(runs, arrays),
-                       floors=robustness_floors(detection, runs, metrics))
+                       floors=robustness_floors(detection, runs, metrics),
+                       aggregates=suite_aggregates(runs, metrics))
 
 
 def write_leaderboard(store: Store, out_dir: Path,

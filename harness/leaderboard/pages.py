@@ -14,15 +14,17 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import PurePosixPath
 
+from harness.leaderboard import svg
+from harness.leaderboard.aggregates import SuiteAggregate
 from harness.leaderboard.ranking import (
     AT_CHANCE, auroc_at_chance, main_metric, ranked, return_at_chance, with_arrow,
 )
 from harness.leaderboard.render import (
     CHANCE_NOTE, DETECTION_ID, DETECTION_TITLE, LEVELS_ID, LEVELS_TITLE, NO_RUNS, STYLE, TITLE,
-    _describe_counts, _describe_statistics, _esc, _html_detection, _html_estimate,
+    MISSING, _describe_counts, _describe_statistics, _esc, _html_detection, _html_estimate,
     _html_level_sweeps, _html_section, _html_section_id, _html_table, suite_pages,
 )
-from harness.leaderboard.tables import Cell, Leaderboard
+from harness.leaderboard.tables import CI_LEVEL, Cell, CurveBand, Leaderboard
 
 FRONT_ROWS = 5
 """Cells of each suite on the front page (the best by the main metric); the suite page has
@@ -108,6 +110,42 @@ def _front_suite(board: Leaderboard, suite: str, page: str) -> list[str]:
     return [*out, "</section>"]
 
 
+AGGREGATES_ID = "aggregates"
+AGGREGATES_TITLE = "Aggregates across envs"
+AGGREGATES_NOTE = (
+    "Clean cells only (no attack, no defense), the envs as tasks. Score: normalized test "
+    "return Ĵ = (J − J_rand) / (J_best − J_rand), J_rand the random policy's IQM and J_best "
+    "the best cell IQM of return/test on the env in this suite (1: the suite's best agent, "
+    "0: chance); IQM over every run of every env, stratified-bootstrap CI (envs as strata). "
+    "Performance profile: the share of runs with Ĵ > τ. Probability of improvement "
+    "P(row > column): for a run of each, that the row agent's return/test is higher (ties "
+    "count half), per env, averaged over the envs.")
+
+
+def _html_aggregates(found: SuiteAggregate) -> list[str]:
+    """The IQM table, the performance profile and the probability-of-improvement matrix."""
+    rows = ["<tr>" + f"<td>{_esc(a.agent)}</td>" + f'<td class="num">{a.envs}</td>'
+            + f'<td class="num">{a.runs}</td>' + _html_estimate(a.score) + "</tr>"
+            for a in found.agents]
+    profiles = [(a.agent, CurveBand(steps=found.taus, mean=a.profile, low=a.profile,
+                                    high=a.profile)) for a in found.agents if a.runs]
+    names = [a.agent for a in found.agents]
+    matrix = ["<tr>" + f"<td>{_esc(x)}</td>" + "".join(
+        f'<td class="num">{MISSING}</td>' if x == y else
+        f'<td class="num">{found.probability(x, y):.2f}</td>' for y in names) + "</tr>"
+        for x in names]
+    return [f'<section id="{AGGREGATES_ID}">', f"<h2>{_esc(AGGREGATES_TITLE)}</h2>",
+            f'<p class="note">{_esc(AGGREGATES_NOTE)}</p>',
+            *_html_table(["agent", "envs", "runs", f"IQM of Ĵ ↑ [{CI_LEVEL:.0%} CI]"], rows),
+            '<div class="plots">',
+            *svg.small_multiples(profiles, f"Performance profile (normalized return/test): "
+                                           f"{found.suite}",
+                                 x_label="τ (normalized return/test)",
+                                 y_label="share of runs with score > τ"),
+            "</div>", "<h3>Probability of improvement P(row &gt; column)</h3>",
+            *_html_table(["agent", *names], matrix), "</section>"]
+
+
 def render_index_html(board: Leaderboard) -> str:
     """The front page: counts, then one ranked headline table per suite (see the module
     docstring)."""
@@ -132,7 +170,10 @@ def render_suite_html(board: Leaderboard, suite: str) -> str:
     floors = [floor for floor in board.floors if floor.suite == suite]
     roc = [curve for curve in board.roc if curve.key.suite == suite]
     cells = [cell for _, section in indexed for cell in section.cells]
-    nav = [*(f'<li><a href="#{_html_section_id(i)}">{_esc(s.env)}</a></li>' for i, s in indexed),
+    aggregate = next((a for a in board.aggregates if a.suite == suite), None)
+    nav = [*([f'<li><a href="#{AGGREGATES_ID}">{_esc(AGGREGATES_TITLE)}</a></li>']
+             if aggregate else []),
+           *(f'<li><a href="#{_html_section_id(i)}">{_esc(s.env)}</a></li>' for i, s in indexed),
            *([f'<li><a href="#{LEVELS_ID}">{_esc(LEVELS_TITLE)}</a></li>'] if sweeps else []),
            *([f'<li><a href="#{DETECTION_ID}">{_esc(DETECTION_TITLE)}</a></li>']
              if detection else [])]
@@ -140,6 +181,8 @@ def render_suite_html(board: Leaderboard, suite: str) -> str:
                f'<p class="note">{len(cells)} cells, {sum(c.runs_ok for c in cells)} of '
                f"{sum(c.runs_total for c in cells)} runs ok. {_esc(_describe_statistics())} "
                f"{_esc(CHANCE_NOTE)}</p>", "<nav><ul>", *nav, "</ul></nav>"]
+    if aggregate is not None:
+        content += _html_aggregates(aggregate)
     for index, section in indexed:
         content += _html_section(index, section, board.attention_of(section))
     content += _html_level_sweeps(sweeps)

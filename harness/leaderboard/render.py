@@ -295,6 +295,7 @@ th[aria-sort="ascending"]::after { content: " \\25B4"; }
 th[aria-sort="descending"]::after { content: " \\25BE"; }
 th:first-child, td:first-child { position: sticky; left: 0; z-index: 1; }
 td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
+td:first-child { white-space: nowrap; }
 .ci { color: #777; }
 .chance { color: #7a4100; background: #fff1c2; border-radius: 3px; padding: 0 0.3rem;
           font-size: 0.75rem; }

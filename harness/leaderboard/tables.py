@@ -18,7 +18,8 @@ import numpy as np
 
 from harness.stats import Summary, summarize
 
-if TYPE_CHECKING:  # generalization.py and detection.py build on this module's keys
+if TYPE_CHECKING:  # generalization.py, detection.py, aggregates.py build on this module's keys
+    from harness.leaderboard.aggregates import SuiteAggregate
     from harness.leaderboard.detection import DetectionRow, Floor, RocCurve
     from harness.leaderboard.generalization import AttentionMap, LevelSweep
 
@@ -162,8 +163,9 @@ class Leaderboard:
 
     ``attention`` holds the cells' mean attention maps and ``level_sweeps`` the metrics
     versus ``train_levels`` (``harness.leaderboard.generalization``); ``detection``, ``roc``
-    and ``floors`` the detector tables (``harness.leaderboard.detection``); all empty by
-    default.
+    and ``floors`` the detector tables (``harness.leaderboard.detection``); ``aggregates``
+    the across-env aggregates of each suite (``harness.leaderboard.aggregates``); all empty
+    by default.
     """
 
     sections: tuple[Section, ...]
@@ -172,6 +174,7 @@ class Leaderboard:
     detection: tuple[DetectionRow, ...] = ()
     roc: tuple[RocCurve, ...] = ()
     floors: tuple[Floor, ...] = ()
+    aggregates: tuple[SuiteAggregate, ...] = ()
 
     def attention_of(self, section: Section) -> tuple[AttentionMap, ...]:
         """The attention maps of ``section``'s cells, in row order."""
