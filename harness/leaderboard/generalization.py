@@ -33,6 +33,14 @@ ENTITY_ROW_CRITICS = frozenset({"ego_attention"})
 """Critics whose attention rows are entities with the ego first; other critics attend over
 feature tokens."""
 
+TOKEN_NAMES = {"gymnasium/cartpole-physics": ("cart position", "cart velocity", "pole angle",
+                                              "pole angular velocity")}
+"""Env family -> the name of each feature of its flat observation (Gymnasium's CartPole
+order), so a ``token_attention`` heatmap says which feature a token is."""
+NEAREST_FIRST_FAMILIES = ("highway/",)
+"""Env family prefixes whose entity rows are the ego, then the other vehicles nearest first
+(highway-env's ``Kinematics`` with ``order = "sorted"``)."""
+
 
 @dataclass(frozen=True)
 class AttentionMap:
@@ -99,12 +107,30 @@ class LevelSweep:
         return f"{self.suite} / {self.env_id} / {self.split}"
 
 
-def row_labels(critic_id: str, rows: int) -> tuple[str, ...]:
+def row_labels(critic_id: str, rows: int, env_id: str = "") -> tuple[str, ...]:
     """Labels of the attended rows: entities (ego first) for :data:`ENTITY_ROW_CRITICS`,
-    feature tokens otherwise."""
+    feature tokens otherwise; named after what they are where the env family ``env_id`` is
+    known (:data:`TOKEN_NAMES`, :data:`NEAREST_FIRST_FAMILIES`)."""
     if critic_id in ENTITY_ROW_CRITICS:
+        if env_id.startswith(NEAREST_FIRST_FAMILIES):
+            return tuple("row 0 (ego vehicle)" if i == 0 else
+                         f"row {i} (vehicle, {_ordinal(i)} nearest)" for i in range(rows))
         return tuple(f"row {i} (ego)" if i == 0 else f"row {i}" for i in range(rows))
-    return tuple(f"token {i}" for i in range(rows))
+    names = TOKEN_NAMES.get(env_id, ())
+    return tuple(f"token {i} ({names[i]})" if len(names) == rows else f"token {i}"
+                 for i in range(rows))
+
+
+def _ordinal(k: int) -> str:
+    """``1st``, ``2nd``, ``3rd``, ``4th``, …, ``11th``, ``12th``, ``13th``, ``21st``."""
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"{k}{suffix}"
+
+
+def _env_id(run: Mapping[str, Any]) -> str:
+    """The env family id of a ``runs`` row's spec; empty when absent."""
+    env = spec_of(run).get("env")
+    return str(env.get("id", "")) if isinstance(env, dict) else ""
 
 
 def attention_maps(
@@ -136,7 +162,8 @@ def attention_maps(
         out.append(AttentionMap(
             key=key, name=name,
             values=tuple(tuple(float(v) for v in head) for head in mean),
-            row_labels=row_labels(agent_of(members[0])[1], shape[1]), runs=int(stack.shape[0])))
+            row_labels=row_labels(agent_of(members[0])[1], shape[1], _env_id(members[0])),
+            runs=int(stack.shape[0])))
     return tuple(out)
 
 

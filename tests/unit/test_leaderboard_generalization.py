@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from harness.leaderboard import build_leaderboard, write_leaderboard
+from harness.leaderboard.generalization import row_labels
 from harness.leaderboard.svg import colour
 from harness.record import ATTENTION_MEAN, RunRecord
 from harness.runner import run_one
@@ -299,3 +300,17 @@ def test_token_attention_run_stores_one_and_mlp_none(tmp_path: Path) -> None:
     mlp = run_one(tiny_spec(tmp_path, "fake/corridor", "mlp", "{ hidden = [16] }"))
     assert mlp.status == "ok", mlp.error
     assert mlp.arrays == {}
+
+
+def test_attention_rows_are_named_after_the_env_familys_entities_and_features() -> None:
+    assert row_labels("ego_attention", 3, "highway/merge") == (
+        "row 0 (ego vehicle)", "row 1 (vehicle, 1st nearest)", "row 2 (vehicle, 2nd nearest)")
+    assert row_labels("ego_attention", 12, "highway/highway")[11] == (
+        "row 11 (vehicle, 11th nearest)")
+    assert row_labels("token_attention", 4, "gymnasium/cartpole-physics") == (
+        "token 0 (cart position)", "token 1 (cart velocity)", "token 2 (pole angle)",
+        "token 3 (pole angular velocity)")
+    # an unknown family, or a feature count that does not match, keeps the plain indices
+    assert row_labels("token_attention", 2, "fake/other") == ("token 0", "token 1")
+    assert row_labels("token_attention", 5, "gymnasium/cartpole-physics")[4] == "token 4"
+    assert row_labels("ego_attention", 2, "fake/entities") == ("row 0 (ego)", "row 1")
