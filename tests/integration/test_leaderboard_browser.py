@@ -123,8 +123,9 @@ def test_pages_of_a_wide_suite_fit_the_window_without_errors(tmp_path: Path) -> 
         out = tmp_path / "leaderboard"
         write_leaderboard(store, out)
     seen = check_pages(out, tmp_path / "profile")
-    legends = [c["labels"] for c in seen["suites/wide.html"]["charts"] if c["labels"]]
-    assert sum(len(labels) for labels in legends[:3]) == 24       # the curves' three panels
+    curves = [c["labels"] for c in seen["suites/wide.html"]["charts"]
+              if c["title"].startswith("Learning curves")]
+    assert [len(labels) for labels in curves] == [10, 10, 4]       # 24 curves in three panels
 
 
 @pytest.mark.slow
