@@ -49,12 +49,25 @@ BODY_PROBE = """<script>
     });
     charts.push({title: chart.getAttribute("aria-label"), labels: labels, styles: styles});
   });
-  document.querySelectorAll("table.sortable th")[0] &&
-    document.querySelectorAll("table.sortable th")[0].click();
+  // sort the first table with a numeric column by it, ascending then descending
+  var sorted = [], cell = document.querySelector("table.sortable td[data-sort]");
+  if (cell) {
+    var table = cell.closest("table"), col = cell.cellIndex;
+    var read = function () {
+      return Array.prototype.map.call(table.tBodies[0].rows, function (row) {
+        var c = row.cells[col];
+        return c.hasAttribute("data-sort") ? parseFloat(c.getAttribute("data-sort")) : null;
+      });
+    };
+    table.tHead.rows[0].cells[col].click();
+    sorted.push(read());
+    table.tHead.rows[0].cells[col].click();
+    sorted.push(read());
+  }
   var probe = document.createElement("pre");
   probe.id = "probe";
   probe.textContent = JSON.stringify({scroll_w: root.scrollWidth, client_w: root.clientWidth,
-    height: root.scrollHeight, errors: window.__errors, charts: charts});
+    height: root.scrollHeight, errors: window.__errors, charts: charts, sorted: sorted});
   document.body.appendChild(probe);
 })();
 </script>"""
@@ -79,7 +92,8 @@ def probe(page: Path, profile: Path) -> dict[str, Any]:
 
 
 def check_pages(out: Path, profile: Path) -> dict[str, dict[str, Any]]:
-    """Probe every page under ``out``, assert the layout bars; the probes by page."""
+    """Probe every page under ``out``, assert the layout bars and that clicking a numeric
+    column's header sorts its table ascending, then descending; the probes by page."""
     pages = [out / "index.html", *sorted((out / "suites").glob("*.html"))]
     results = {}
     for page in pages:
@@ -89,6 +103,11 @@ def check_pages(out: Path, profile: Path) -> dict[str, dict[str, Any]]:
         assert seen["client_w"] <= WINDOW_W
         assert seen["scroll_w"] <= seen["client_w"], (
             f"{name} scrolls sideways: {seen['scroll_w']} px wide in {seen['client_w']} px")
+        if seen["sorted"]:
+            ascending, descending = ([v for v in values if v is not None]
+                                     for values in seen["sorted"])
+            assert ascending == sorted(ascending) and descending == sorted(ascending)[::-1], (
+                f"{name}: sorting by a column gave {seen['sorted']}")
         for chart in seen["charts"]:
             assert len(set(chart["labels"])) == len(chart["labels"]), (
                 f"{name}: repeated legend entries in {chart['title']!r}")
