@@ -142,7 +142,8 @@ def test_every_metric_shows_including_unknown_names(store: Store, tmp_path: Path
 
 def test_html_is_self_contained_with_inline_plots(store: Store, tmp_path: Path) -> None:
     page = written(store, tmp_path / "out")[PAGE]
-    assert "<style>" in page and page.count("<svg ") == 2
+    # the two agents' performance profile, the learning curves, train vs test
+    assert "<style>" in page and page.count("<svg ") == 3
     assert "<polyline" in page and "<circle" in page
     for external in ("<link", "src=", "@import", "url("):
         assert external not in page
