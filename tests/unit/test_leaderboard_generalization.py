@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from harness.leaderboard import build_leaderboard, write_leaderboard
+from harness.leaderboard.generalization import row_labels
 from harness.leaderboard.svg import colour
 from harness.record import ATTENTION_MEAN, RunRecord
 from harness.runner import run_one
@@ -73,7 +74,12 @@ def store(tmp_path: Path) -> Iterator[Store]:
 
 
 def written(store: Store, out_dir: Path) -> dict[str, str]:
-    return {p.name: p.read_text(encoding="utf-8") for p in write_leaderboard(store, out_dir)}
+    """The files written by name, and ``pages``: every HTML page (front and suite pages)."""
+    paths = write_leaderboard(store, out_dir)
+    files = {p.name: p.read_text(encoding="utf-8") for p in paths}
+    files["pages"] = "\n".join(p.read_text(encoding="utf-8") for p in paths
+                                if p.suffix == ".html")
+    return files
 
 
 # -- store ----------------------------------------------------------------------------------
@@ -152,9 +158,9 @@ def test_attention_is_the_mean_over_ok_seeds_with_row_labels(store: Store) -> No
 
 def test_heatmap_and_attention_table_appear(store: Store, tmp_path: Path) -> None:
     files = written(store, tmp_path / "out")
-    markdown, page = files["leaderboard.md"], files["index.html"]
+    markdown, page = files["leaderboard.md"], files["pages"]
     assert "**Attention** (`attention/mean`" in markdown
-    assert "heatmaps in index.html, `#section-" in markdown
+    assert "heatmaps in [suites/gen.html#section-0](suites/gen.html#section-0)" in markdown
     assert "| agent | attack | defense | seeds | row | head 0 | head 1 |" in markdown
     assert "| dqn-ego | none | none | 2 | row 0 (ego) | 0.6 | 0.5 |" in markdown
     assert "| dqn-ego | none | none | 2 | row 1 | 0.15 | 0.5 |" in markdown
@@ -175,7 +181,7 @@ def test_cells_without_arrays_get_no_heatmap(tmp_path: Path) -> None:
         db.write_record(record(EGO, "e", 0, spec=spec_json(4, "mlp"), metrics={"gap": 1.0}))
         files = written(db, tmp_path / "out")
     assert "**Attention**" not in files["leaderboard.md"]
-    assert "mean attention weight" not in files["index.html"]
+    assert "mean attention weight" not in files["pages"]
 
 
 # -- leaderboard: gap versus train_levels ---------------------------------------------------
@@ -198,7 +204,7 @@ def test_level_sweeps_group_by_spec_and_hold_the_exact_iqm(store: Store) -> None
 
 def test_gap_vs_levels_table_and_log_scaled_plot_appear(store: Store, tmp_path: Path) -> None:
     files = written(store, tmp_path / "out")
-    markdown, page = files["leaderboard.md"], files["index.html"]
+    markdown, page = files["leaderboard.md"], files["pages"]
     assert "## Generalization vs number of training levels" in markdown
     assert "### gen / fake/corridor / iid: gap" in markdown
     assert ("| agent | attack | defense | train_levels=4 | train_levels=16 | train_levels=64 |"
@@ -228,7 +234,7 @@ def test_no_sweep_without_two_train_levels(tmp_path: Path) -> None:
         files = written(db, tmp_path / "out")
     assert board.level_sweeps == ()
     assert "Generalization vs number" not in files["leaderboard.md"]
-    assert 'id="train-levels"' not in files["index.html"]
+    assert 'id="train-levels"' not in files["pages"]
 
 
 def test_same_store_gives_byte_identical_files(store: Store, tmp_path: Path) -> None:
@@ -294,3 +300,17 @@ def test_token_attention_run_stores_one_and_mlp_none(tmp_path: Path) -> None:
     mlp = run_one(tiny_spec(tmp_path, "fake/corridor", "mlp", "{ hidden = [16] }"))
     assert mlp.status == "ok", mlp.error
     assert mlp.arrays == {}
+
+
+def test_attention_rows_are_named_after_the_env_familys_entities_and_features() -> None:
+    assert row_labels("ego_attention", 3, "highway/merge") == (
+        "row 0 (ego vehicle)", "row 1 (vehicle, 1st nearest)", "row 2 (vehicle, 2nd nearest)")
+    assert row_labels("ego_attention", 12, "highway/highway")[11] == (
+        "row 11 (vehicle, 11th nearest)")
+    assert row_labels("token_attention", 4, "gymnasium/cartpole-physics") == (
+        "token 0 (cart position)", "token 1 (cart velocity)", "token 2 (pole angle)",
+        "token 3 (pole angular velocity)")
+    # an unknown family, or a feature count that does not match, keeps the plain indices
+    assert row_labels("token_attention", 2, "fake/other") == ("token 0", "token 1")
+    assert row_labels("token_attention", 5, "gymnasium/cartpole-physics")[4] == "token 4"
+    assert row_labels("ego_attention", 2, "fake/entities") == ("row 0 (ego)", "row 1")
