@@ -30,7 +30,9 @@ TITLE = "Bellwether leaderboard"
 SUITES_DIR = "suites"
 """The leaderboard subfolder of the suite pages."""
 CSV_COLUMNS = ("suite", "env", "agent", "attack", "defense", "metric", "n", "iqm", "ci_low",
-               "ci_high", "mean", "median", "runs_ok", "runs_total")
+               "ci_high", "mean", "median", "runs_ok", "runs_total", "status")
+"""``status`` is the cell's: ``ok`` (every run ok), ``partial`` (some runs not ok) or ``failed``
+(no run ok: its rows keep ``n`` 0 and ``nan`` estimates)."""
 NO_RUNS = "No runs in the store yet; run a suite first (`bellwether run <suite.toml>`)."
 MISSING = "—"
 ESTIMATE_HEADER = f"IQM [{CI_LEVEL:.0%} CI]"
@@ -274,11 +276,18 @@ def csv_text(value: str) -> str:
     return f"'{value}" if value.startswith(FORMULA_PREFIXES) else value
 
 
+def cell_status(runs_ok: int, runs_total: int) -> str:
+    """``ok`` when every run of a cell is ok, ``failed`` when none is, else ``partial``."""
+    if runs_ok == runs_total:
+        return "ok"
+    return "failed" if runs_ok == 0 else "partial"
+
+
 def render_csv(board: Leaderboard) -> str:
     """Long format: one row per cell and metric, columns :data:`CSV_COLUMNS`.
 
     A cell without a metric (every run failed) keeps the rows of its section's metrics, with
-    ``n`` 0, ``nan`` estimates and its run counts (one row with an empty metric when no cell of
+    ``n`` 0, ``nan`` estimates, its run counts and ``status`` ``failed`` (one row with an empty metric when no cell of
     the section has one). Text cells pass through :func:`csv_text`.
     """
     buffer = io.StringIO()
@@ -290,7 +299,7 @@ def render_csv(board: Leaderboard) -> str:
             key = cell.key
             labels = [csv_text(text) for text in
                       (key.suite, key.env, key.agent, key.attack, key.defense)]
-            counts = [cell.runs_ok, cell.runs_total]
+            counts = [cell.runs_ok, cell.runs_total, cell_status(cell.runs_ok, cell.runs_total)]
             for name, s in cell.metrics:
                 writer.writerow([
                     *labels, csv_text(name), s.n,

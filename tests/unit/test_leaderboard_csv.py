@@ -58,8 +58,10 @@ def test_a_cell_whose_runs_all_failed_keeps_its_rows_and_counts(tmp_path: Path) 
                     + [record("broken", 2, {}, status="diverged")])
     broken = [r for r in rows if r["agent"] == "broken"]
     assert [r["metric"] for r in broken] == ["gap", "return/test"]
+    assert {r["status"] for r in rows if r["agent"] == "ok-agent"} == {"ok"}
     for row in broken:
-        assert (row["n"], row["runs_ok"], row["runs_total"]) == ("0", "0", "3")
+        assert (row["n"], row["runs_ok"], row["runs_total"], row["status"]) == (
+            "0", "0", "3", "failed")
         assert row["iqm"] == row["ci_low"] == row["mean"] == "nan"
 
 
@@ -67,4 +69,11 @@ def test_a_section_without_any_metric_keeps_one_row_per_cell(tmp_path: Path) -> 
     rows = csv_rows(tmp_path, [record("broken", 0, {}, status="failed")])
     assert len(rows) == 1
     assert (rows[0]["agent"], rows[0]["metric"], rows[0]["n"], rows[0]["runs_ok"],
-            rows[0]["runs_total"]) == ("broken", "", "0", "0", "1")
+            rows[0]["runs_total"], rows[0]["status"]) == ("broken", "", "0", "0", "1", "failed")
+
+
+def test_a_cell_with_some_failed_runs_is_partial(tmp_path: Path) -> None:
+    rows = csv_rows(tmp_path, [record("dqn", 0, {"return/test": 1.0}),
+                               record("dqn", 1, {}, status="failed")])
+    assert [(r["metric"], r["n"], r["runs_ok"], r["runs_total"], r["status"]) for r in rows] == [
+        ("return/test", "1", "1", "2", "partial")]
