@@ -73,9 +73,12 @@ def test_the_site_builds_strict_with_the_generated_pages(tmp_path: Path) -> None
     result = build(site)
     assert result.returncode == 0, result.stderr
     html = (site / "site" / "reference" / "components" / "index.html").read_text("utf-8")
+    # the build loads Bellwether's own components only; this process has the test plugin's too
     for kind, registry in all_registries().items():
         for entry in registry:
-            assert f'id="{reference.component_anchor(kind, entry.name)}"' in html
+            if entry.provider.source is None:
+                assert f'id="{reference.component_anchor(kind, entry.name)}"' in html
+    assert 'id="env-gymnasium-cartpole-physics"' in html and 'id="env-fake-corridor"' not in html
     assert (site / "site" / "reference" / "metric-names" / "index.html").exists()
     assert not (site / "site" / "hooks").exists(), "build code is not published"
 
