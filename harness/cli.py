@@ -31,6 +31,8 @@ EXIT_OK, EXIT_RUN_FAILED, EXIT_CONFIG = 0, 1, 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
 DEFAULT_RESULTS = Path("results")
 EXECUTOR_CHOICES = ("serial", "process", "ray")
+QUIET_HELP = ("no progress on stderr (a bar on a terminal, else a line every "
+              "$BELLWETHER_PROGRESS_INTERVAL_S seconds, default 30)")
 
 
 class _OptionError(ValueError):
@@ -52,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_execution_options(run)
     run.add_argument("--no-leaderboard", action="store_true",
                      help="do not rebuild <results>/leaderboard after the runs")
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     run.add_argument("--check", action="store_true",
                      help="exit 1 when an [[expect]] of the suite fails (each one's verdict "
                           "is printed either way)")
@@ -116,6 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--save", action="store_true",
                          help="write the runs as the baseline instead of comparing; refused "
                               "while a run is not ok or an [[expect]] fails")
+    compare.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     compare.add_argument("--force", action="store_true",
                          help="with --save: write the baseline from the ok runs even so")
 
@@ -237,6 +240,12 @@ def _execution_options(args: argparse.Namespace) -> dict[str, Any]:
         raise _OptionError(f"--workers: given {args.workers}; allowed: an integer >= 1")
     options: dict[str, Any] = {"executor": executor, "workers": args.workers,
                                "retries": DEFAULT_RETRIES}
+    from harness.runner.progress import progress_interval_from_env
+
+    try:
+        options["progress_interval_s"] = progress_interval_from_env()
+    except ValueError as exc:
+        raise _OptionError(str(exc)) from None
     if args.checkpoint_every is not None:
         if args.checkpoint_every < 0:
             raise _OptionError(f"--checkpoint-every: given {args.checkpoint_every}; allowed: "
@@ -566,7 +575,7 @@ def _cmd_compare(args: argparse.Namespace, out: Console, err: Console) -> int:
             return EXIT_CONFIG
         specs = expand(suite, args.tier)
         try:
-            outcome = run_suite(specs, store, **options)
+            outcome = run_suite(specs, store, console=None if args.quiet else err, **options)
         except SuiteInterrupted as stop:
             out.print(f"{suite.name}: interrupted: {stop.outcome.summary()}", markup=False)
             return EXIT_INTERRUPTED

@@ -41,15 +41,6 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
-from rich.markup import escape
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 
 from harness.checkpoint import (
     CHECKPOINTS_DIRNAME,
@@ -62,6 +53,7 @@ from harness.plugins import load_components
 from harness.registry import ENVS, load_builtin_components
 from harness.runner.claims import ClaimQueue, RunClaims
 from harness.runner.detection import derive_detection_metrics
+from harness.runner.progress import ProgressDisplay, progress_interval_from_env
 from harness.runner.run import provenance, run_one
 from harness.runner.security import MODELS_DIRNAME, derive_security_metrics
 from harness.store import Store
@@ -247,7 +239,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
               cpus_per_run: float = 1.0, address: str | None = None,
               checkpoint_every: int = DEFAULT_CHECKPOINT_FRAMES,
               rerun_before: datetime | None = None,
-              wait_for_others: bool = False) -> SuiteOutcome:
+              wait_for_others: bool = False,
+              progress_interval_s: float | None = None) -> SuiteOutcome:
     """Run every unfinished spec and write each record to ``store`` as it finishes.
 
     Specs whose env family needs an extra that is not installed are not run; the outcome
@@ -264,7 +257,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             or ``ray`` (Ray tasks; needs the ``ray`` extra).
         workers: parallel runs for ``process``, CPUs of the local Ray instance for ``ray``;
             default one per core.
-        console: where the progress bar goes; quiet when None.
+        console: where progress goes (``harness.runner.progress``): a rich bar on a
+            terminal, a plain line every ``progress_interval_s`` elsewhere; quiet when None.
         run_timeout_s: wall-clock limit of one run, from when its worker starts it; a run
             past it has its worker killed and is recorded ``failed`` (error ``timeout: ...``).
             Not with ``serial``, which cannot stop a run.
@@ -283,9 +277,12 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
         wait_for_others: wait for the runs that another process claimed
             (``harness.runner.claims``) until it stores them or is gone (then take them over
             and resume them from their checkpoints), instead of leaving them to it.
+        progress_interval_s: seconds between plain progress lines; default
+            ``BELLWETHER_PROGRESS_INTERVAL_S`` or 30.
 
     Raises:
-        ValueError: an unknown executor or an option it does not take.
+        ValueError: an unknown executor or an option it does not take, or a progress
+            interval that is not a number of seconds > 0.
         SuiteInterrupted: on Ctrl-C, after the workers are stopped.
         ExecutorError, MissingExtraError: Ray cannot start or is not installed.
     """
@@ -299,6 +296,10 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
     if rerun_before is not None and rerun_before.tzinfo is None:
         raise ValueError(f"rerun_before = {rerun_before.isoformat()}; allowed: a "
                          "timezone-aware datetime")
+    if progress_interval_s is None:
+        progress_interval_s = progress_interval_from_env()
+    elif not (math.isfinite(progress_interval_s) and progress_interval_s > 0):
+        raise ValueError(f"progress_interval_s = {progress_interval_s}; allowed: seconds > 0")
     unavailable = unavailable_specs(specs)
     missing = {run_id for ids in unavailable.values() for run_id in ids}
     specs = [s for s in specs if s.run_id not in missing]
@@ -312,7 +313,7 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
                                     checkpoint_every) if checkpoint_every > 0 else None)
     files = _RunFiles(models_dir, checkpoints)
     if todo:
-        with _ProgressDisplay(todo, console) as display, RunClaims(store) as claims:
+        with ProgressDisplay(todo, console, progress_interval_s) as display, RunClaims(store) as claims:
             queue = ClaimQueue(todo, claims, finished_before, wait=wait_for_others,
                                settled=display.drop)
             outcome.running_elsewhere = queue.running_elsewhere
@@ -396,7 +397,7 @@ def _run_todo(queue: ClaimQueue, driver: _Driver, files: _RunFiles,
 class _Driver:
     """The driver's side of every executor: records in, store rows and progress out."""
 
-    def __init__(self, store: Store, outcome: SuiteOutcome, display: _ProgressDisplay,
+    def __init__(self, store: Store, outcome: SuiteOutcome, display: ProgressDisplay,
                  checkpoints: CheckpointPolicy | None = None,
                  claims: RunClaims | None = None) -> None:
         self.store = store
@@ -562,7 +563,7 @@ class _PoolWorker:
     def running_s(self) -> float:
         return time.monotonic() - self._started
 
-    def receive(self, display: _ProgressDisplay) -> list[RunRecord]:
+    def receive(self, display: ProgressDisplay) -> list[RunRecord]:
         """Read every waiting message: progress goes to ``display``, records are returned."""
         records = []
         try:
@@ -794,80 +795,3 @@ def _run_ray(queue: ClaimQueue, driver: _Driver, files: _RunFiles, options: _Opt
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else ""
-
-
-# -- progress ----------------------------------------------------------------------------------
-
-
-class _ProgressDisplay:
-    """A rich progress bar: runs done/total, current frames/s, ETA (from frames)."""
-
-    def __init__(self, specs: Sequence[RunSpec], console: Console | None) -> None:
-        self._budget = {s.run_id: s.budget.frames for s in specs}
-        self._frames: dict[str, int] = {}
-        self._done: set[str] = set()
-        self._runs_total = len(specs)
-        self._runs_done = 0
-        self._rate = 0.0
-        self._last = (time.perf_counter(), 0)
-        self._progress: Progress | None = None
-        if console is not None:
-            self._progress = Progress(
-                TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                TextColumn("frames  {task.fields[rate]} frames/s  {task.fields[runs]}"),
-                TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                console=console, transient=False)
-            self._task = self._progress.add_task("runs", total=sum(self._budget.values()),
-                                                 rate="-", runs=self._runs_text())
-
-    def _runs_text(self) -> str:
-        return f"{self._runs_done}/{self._runs_total} runs done"
-
-    def __enter__(self) -> _ProgressDisplay:
-        if self._progress is not None:
-            self._progress.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._progress is not None:
-            self._progress.stop()
-
-    def frames(self, run_id: str, frames: int) -> None:
-        if run_id in self._done:
-            return  # a late report of a finished run
-        self._frames[run_id] = min(frames, self._budget.get(run_id, frames))
-        self._refresh()
-
-    def drop(self, run_id: str) -> None:
-        """Leave out a run that another process runs or ran."""
-        if run_id in self._budget and run_id not in self._done:
-            del self._budget[run_id]
-            self._frames.pop(run_id, None)
-            self._runs_total -= 1
-            if self._progress is not None:
-                self._progress.update(self._task, total=sum(self._budget.values()))
-            self._refresh()
-
-    def done(self, record: RunRecord) -> None:
-        self._frames[record.run_id] = self._budget.get(record.run_id, 0)
-        self._done.add(record.run_id)
-        self._runs_done += 1
-        if record.status != "ok" and self._progress is not None:
-            first_line = (record.error or "").splitlines()[0] if record.error else ""
-            self._progress.console.print(
-                f"[red]{record.status}[/red] {escape(record.env)} / {escape(record.agent)} / "
-                f"seed {record.seed}: {escape(first_line)}", highlight=False)
-        self._refresh()
-
-    def _refresh(self) -> None:
-        total = sum(self._frames.values())
-        now = time.perf_counter()
-        then, before = self._last
-        if now - then >= 1.0:
-            instant = (total - before) / (now - then)
-            self._rate = instant if self._rate == 0 else 0.7 * self._rate + 0.3 * instant
-            self._last = (now, total)
-        if self._progress is not None:
-            self._progress.update(self._task, completed=total,
-                                  rate=f"{self._rate:,.0f}" if self._rate else "-",
-                                  runs=self._runs_text())

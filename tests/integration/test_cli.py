@@ -1,7 +1,7 @@
 """The ``bellwether`` command: exit codes, located config errors, the store and leaderboard files.
 
 Most tests call ``harness.cli.main`` in-process (so monkeypatches apply, with the serial
-executor); two go through a real subprocess of the console script.
+executor); a few go through a real subprocess of the console script.
 """
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 
 import os
+import re
 import sqlite3
 import subprocess
 import sys
@@ -20,6 +21,7 @@ import pytest
 
 from harness.agents import DQNAgent
 from harness.cli import main
+from harness.runner.progress import PROGRESS_INTERVAL_ENV
 from harness.store import STORE_FILENAME
 from harness.suite import expand, load_suite
 
@@ -471,6 +473,57 @@ def test_console_script_runs_a_suite(tiny_suite: Path, tmp_path: Path) -> None:
     assert [s for _, s, _ in store_rows(tmp_path / "results")] == ["ok", "ok"]
     assert (tmp_path / "results" / "leaderboard" / "index.html").is_file()
     assert "2 ok" in done.stdout
+
+
+PROGRESS_LINE = re.compile(r"^progress: ([\d,]+)/([\d,]+) frames \(\d+%\), (-|[\d,]+) frames/s, "
+                           r"runs (\d+)/(\d+) done, ETA (-|\d+:\d\d:\d\d)$")
+
+
+def test_run_with_stderr_in_a_pipe_prints_progress_lines_while_it_runs(
+        tiny_suite: Path, tmp_path: Path) -> None:
+    suite = tiny_suite.read_text().replace("frames = 400", "frames = 2000")
+    tiny_suite.write_text(suite)
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    env[PROGRESS_INTERVAL_ENV] = "0.1"
+    with (tmp_path / "stdout.txt").open("w") as stdout:
+        process = subprocess.Popen(
+            [*_command(), "run", str(tiny_suite), "--executor", "serial", "--no-leaderboard"],
+            cwd=tmp_path, env=env, stdout=stdout, stderr=subprocess.PIPE, text=True)
+        try:
+            seen = []  # (the line, whether the process was still running once it was read)
+            assert process.stderr is not None
+            for line in process.stderr:
+                seen.append((line.rstrip("\n"), process.poll() is None))
+            assert process.wait(timeout=120) == 0, "\n".join(text for text, _ in seen)
+        finally:
+            process.kill()
+            process.wait()
+    progress = [(PROGRESS_LINE.match(text), running) for text, running in seen]
+    assert progress and all(match for match, _ in progress), seen
+    frames = [int(m.group(1).replace(",", "")) for m, _ in progress]
+    assert frames == sorted(frames) and frames[-1] == 4000
+    assert {m.group(2) for m, _ in progress} == {"4,000"}
+    # read from the pipe before the run ended: more than one count short of the total
+    during = {f for f, (_, running) in zip(frames, progress) if running and 0 < f < 4000}
+    assert len(during) >= 2, seen
+    assert progress[-1][0].group(0).endswith("runs 2/2 done, ETA 0:00:00")
+
+
+def test_quiet_prints_no_progress(tiny_suite: Path, tmp_path: Path) -> None:
+    done = _subprocess("run", tiny_suite, "--executor", "serial", "--quiet", "--no-leaderboard",
+                       cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "progress:" not in done.stderr and "frames" not in done.stderr
+
+
+def test_a_bad_progress_interval_exits_2_and_writes_nothing(
+        tiny_suite: Path, tmp_path: Path, capsys, monkeypatch) -> None:  # noqa: ANN001
+    monkeypatch.setenv(PROGRESS_INTERVAL_ENV, "soon")
+    code, _, err = run_cli(capsys, "run", tiny_suite, "--results", tmp_path / "r")
+    assert code == 2
+    assert one_line(err) == (f"error: environment variable {PROGRESS_INTERVAL_ENV}: given "
+                             "'soon'; allowed: a number of seconds > 0, e.g. 30")
+    assert not (tmp_path / "r").exists()
 
 
 def test_python_dash_m_harness_reports_a_config_error(tiny_suite: Path, tmp_path: Path) -> None:
