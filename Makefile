@@ -7,6 +7,7 @@
 #                then the bench numbers, results/leaderboard/ and results/FINDINGS.md from that store
 # make tables  - only the last step: results/leaderboard/ and results/FINDINGS.md from the store
 # make check-tables - rebuild them elsewhere and fail unless the committed ones are byte-identical
+# make browser - install Chromium (the Debian package) for the browser tests, when missing
 PYTHON ?= python3.11
 VENV ?= .venv
 # torchrl 0.15's compiled extension (prioritized replay) matches this torch; override with care.
@@ -33,7 +34,7 @@ PUBLISH_BENCH := results/bench/throughput.json results/bench/highway_throughput.
 TABLES_ARGS = --results $(PUBLISH_RESULTS) $(addprefix --bench ,$(PUBLISH_BENCH)) \
 	$(addprefix --expect ,$(PUBLISH_SUITES))
 
-.PHONY: demo test bench docs publish tables check-tables install clean-results
+.PHONY: demo test bench docs publish tables check-tables install clean-results browser
 
 install: $(STAMP)
 
@@ -58,6 +59,25 @@ demo: install
 
 test: install
 	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+
+# tests/integration/test_leaderboard_browser.py drives headless Chromium and skips, with the
+# reason, where `chromium` is not on PATH. As root with apt-get this installs the package;
+# otherwise it prints why not and the command to run, and succeeds (nothing to do here).
+browser:
+	@if command -v chromium >/dev/null 2>&1; then \
+		echo "browser: chromium is installed ($$(command -v chromium))"; \
+	elif ! command -v apt-get >/dev/null 2>&1; then \
+		echo "browser: chromium is missing and apt-get is not available: install Chromium" \
+			"with this system's package manager (the browser tests skip without it)"; \
+	elif [ "$$(id -u)" != 0 ]; then \
+		echo "browser: chromium is missing and this is not root: run" \
+			"'sudo apt-get update && sudo apt-get install -y chromium' (the browser tests skip" \
+			"without it)"; \
+	else \
+		echo "browser: installing chromium"; \
+		apt-get update && DEBIAN_FRONTEND=noninteractive \
+			apt-get install -y --no-install-recommends chromium; \
+	fi
 
 bench: install
 	$(BIN)/python bench/throughput.py
