@@ -53,7 +53,11 @@ from harness.plugins import load_components
 from harness.registry import ENVS, load_builtin_components
 from harness.runner.claims import ClaimQueue, RunClaims
 from harness.runner.detection import derive_detection_metrics
-from harness.runner.progress import ProgressDisplay, progress_interval_from_env
+from harness.runner.progress import (
+    DEFAULT_PROGRESS_INTERVAL_S,
+    ProgressDisplay,
+    progress_interval_from_env,
+)
 from harness.runner.run import provenance, run_one
 from harness.runner.security import MODELS_DIRNAME, derive_security_metrics
 from harness.store import Store
@@ -278,11 +282,11 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             (``harness.runner.claims``) until it stores them or is gone (then take them over
             and resume them from their checkpoints), instead of leaving them to it.
         progress_interval_s: seconds between plain progress lines; default
-            ``BELLWETHER_PROGRESS_INTERVAL_S`` or 30.
+            ``BELLWETHER_PROGRESS_INTERVAL_S`` (read only with a ``console``) or 30.
 
     Raises:
         ValueError: an unknown executor or an option it does not take, or a progress
-            interval that is not a number of seconds > 0.
+            interval (or, with a ``console``, its variable) that is not seconds > 0.
         SuiteInterrupted: on Ctrl-C, after the workers are stopped.
         ExecutorError, MissingExtraError: Ray cannot start or is not installed.
     """
@@ -296,8 +300,9 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
     if rerun_before is not None and rerun_before.tzinfo is None:
         raise ValueError(f"rerun_before = {rerun_before.isoformat()}; allowed: a "
                          "timezone-aware datetime")
-    if progress_interval_s is None:
-        progress_interval_s = progress_interval_from_env()
+    if progress_interval_s is None:  # the variable matters only where lines are printed
+        progress_interval_s = (progress_interval_from_env() if console is not None
+                               else DEFAULT_PROGRESS_INTERVAL_S)
     elif not (math.isfinite(progress_interval_s) and progress_interval_s > 0):
         raise ValueError(f"progress_interval_s = {progress_interval_s}; allowed: seconds > 0")
     unavailable = unavailable_specs(specs)

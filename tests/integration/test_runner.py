@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from pathlib import Path
 
 import pytest
 import torch
+from rich.console import Console
 from tensordict import TensorDict
 
 from harness.agents import DQNAgent
 from harness.agents.dqn import DirectDQNLoss
 from harness.runner import run_one, run_suite
+from harness.runner.progress import PROGRESS_INTERVAL_ENV
 from harness.store import Store
 from harness.suite import RunSpec, expand, load_suite, package_versions
 
@@ -172,6 +175,17 @@ def test_duplicate_specs_run_once(specs: list[RunSpec], tmp_path: Path) -> None:
 def test_an_unknown_executor_is_rejected(specs: list[RunSpec], tmp_path: Path) -> None:
     with Store.in_results(tmp_path) as store, pytest.raises(ValueError, match="serial"):
         run_suite(specs, store, executor="threads")
+
+
+def test_a_progress_interval_that_is_not_seconds_is_rejected_before_any_run(
+        specs: list[RunSpec], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with Store.in_results(tmp_path) as store:
+        with pytest.raises(ValueError, match=r"progress_interval_s = 0; allowed: seconds > 0"):
+            run_suite(specs, store, executor="serial", progress_interval_s=0)
+        monkeypatch.setenv(PROGRESS_INTERVAL_ENV, "never")
+        with pytest.raises(ValueError, match=f"{PROGRESS_INTERVAL_ENV}: given 'never'"):
+            run_suite(specs, store, executor="serial", console=Console(file=io.StringIO()))
+        assert store.runs() == []
 
 
 def test_the_process_executor_gives_the_serial_metrics(specs: list[RunSpec],
