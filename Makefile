@@ -102,8 +102,10 @@ tables: install
 		--findings results/FINDINGS.md
 
 # The committed tables must be what the committed store (and bench files) give, byte for byte.
+# They are rebuilt in a folder beside results/, so that the findings' relative links to the
+# suite files come out as they do in results/FINDINGS.md.
 check-tables: install
-	@dir=$$(mktemp -d) && trap 'rm -rf "$$dir"' EXIT && \
+	@dir=$$(mktemp -d ./.check-tables.XXXXXX) && trap 'rm -rf "$$dir"' EXIT && \
 	$(BIN)/bellwether leaderboard $(TABLES_ARGS) --out "$$dir/leaderboard" \
 		--findings "$$dir/FINDINGS.md" >/dev/null && \
 	{ diff -rq results/leaderboard "$$dir/leaderboard" && \

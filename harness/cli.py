@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 from contextlib import ExitStack
@@ -465,7 +466,7 @@ def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> in
         findings = None
         if args.findings is not None:
             findings = _findings_text(store, board, args.suites, args.expect, args.bench,
-                                      err)
+                                      err, args.findings)
             if findings is None:
                 return EXIT_CONFIG
         written = _write_leaderboard(store, args.out or args.results / "leaderboard", out, err,
@@ -484,9 +485,10 @@ def _cmd_leaderboard(args: argparse.Namespace, out: Console, err: Console) -> in
 
 def _findings_text(store: Store, board: Leaderboard, suites_dir: Path,
                    expect: Sequence[str], bench_files: Sequence[Path],
-                   err: Console) -> str | None:
-    """The findings of ``store`` (``board`` is its leaderboard); None (with a message) when a
-    suite file of a stored or expected suite or a bench file cannot be read."""
+                   err: Console, findings_path: Path) -> str | None:
+    """The findings of ``store`` (``board`` is its leaderboard) to be written to
+    ``findings_path``; None (with a message) when a suite file of a stored or expected suite
+    or a bench file cannot be read."""
     from harness.errors import ConfigError
     from harness.leaderboard.findings import BenchFileError, load_bench, render_findings
     from harness.suite import expand, load_suite
@@ -516,7 +518,11 @@ def _findings_text(store: Store, board: Leaderboard, suites_dir: Path,
             err.print(f"error: --bench: {exc}", markup=False)
             return None
         bench[kind] = data
-    return render_findings(runs, store.metrics(), expected=expected, bench=bench, board=board)
+    # links to the suite files relative to where the findings go, so they work when opened
+    suites_href = Path(os.path.relpath(suites_dir.resolve(),
+                                       findings_path.resolve().parent)).as_posix()
+    return render_findings(runs, store.metrics(), expected=expected, bench=bench, board=board,
+                           suites_href=suites_href)
 
 
 def _write_leaderboard(store, out_dir: Path, out: Console,  # noqa: ANN001

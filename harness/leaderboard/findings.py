@@ -218,23 +218,29 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     return [*md_table(header, [[md_text(v) for v in row] for row in rows]), ""]
 
 
-def _suite_link(suite: str) -> str:
-    return f"[`suites/{suite}.toml`](../suites/{suite}.toml)"
+SUITES_HREF = "../suites"
+"""Where the suite files are, relative to the findings file (``results/FINDINGS.md``)."""
 
 
-def _reproduce(suites: Sequence[str]) -> str:
+def _suite_link(suite: str, href: str) -> str:
+    return f"[`suites/{suite}.toml`]({href}/{suite}.toml)"
+
+
+def _reproduce(suites: Sequence[str], href: str) -> str:
     names = sorted(set(suites))
     if not names:
         return ""
-    return "Reproduce: " + ", ".join(f"`bellwether run` {_suite_link(s)}" for s in names) + "."
+    return "Reproduce: " + ", ".join(f"`bellwether run` {_suite_link(s, href)}"
+                                     for s in names) + "."
 
 
 class _Findings:
     """Builds the document; ``claims`` collects the literature verdicts as sections run."""
 
     def __init__(self, runs: Sequence[Mapping[str, Any]],
-                 metrics: Mapping[str, Mapping[str, float]]) -> None:
+                 metrics: Mapping[str, Mapping[str, float]], suites_href: str) -> None:
         self.runs = runs
+        self.suites_href = suites_href
         self.metrics = metrics
         self.cells = _cells(runs)
         self.by_key = {cell.key: cell for cell in self.cells}
@@ -272,7 +278,7 @@ class _Findings:
             status = MISSING if want is None else "complete" if len(ok) >= want else "incomplete"
             if status == "incomplete":
                 incomplete.append(f"{suite} ({len(ok)} of {want} runs ok)")
-            rows.append([_suite_link(suite), str(len(ok)),
+            rows.append([_suite_link(suite, self.suites_href), str(len(ok)),
                          str(len(members) - len(ok)), MISSING if want is None else str(want),
                          str(min(seeds)) if seeds else "0", status])
         provisional = ([f"**Provisional:** the store does not hold every run of "
@@ -306,7 +312,7 @@ class _Findings:
                        "gap/normalized"], rows)
         out += self._levels(clean)
         out += self._regularizers(clean)
-        out.append(_reproduce([c.key.suite for c in clean]))
+        out.append(_reproduce([c.key.suite for c in clean], self.suites_href))
         return [*out, ""]
 
     def _levels(self, clean: Sequence[_Cell]) -> list[str]:
@@ -410,7 +416,7 @@ class _Findings:
                 *_table(["suite", "env", "attack", "agents", "parameters",
                          "return/test (attention)", "return/test (MLP)", "Δreturn/test",
                          "Δreturn/train", "Δgap", "verdict"], rows),
-                _reproduce(suites), ""]
+                _reproduce(suites, self.suites_href), ""]
 
     # -- attacks ----------------------------------------------------------------------------
 
@@ -449,7 +455,7 @@ class _Findings:
                 *_table(["suite", "env", "agent", "family", "rate", "attack", "seeds",
                          "attack/impact", "attack/brr", "attack/asr_corrected", "return/test"],
                         rows),
-                _reproduce(suites), ""]
+                _reproduce(suites, self.suites_href), ""]
 
     # -- detectors --------------------------------------------------------------------------
 
@@ -475,7 +481,7 @@ class _Findings:
                 "family, rate and configuration), the adaptive `td_consistent` included.", "",
                 *_table(["suite", "env", "agent", "detector", "floor (AUROC)", "worst attack",
                          "families"], _floor_rows(floors, "auroc")),
-                _reproduce([r.key.suite for r in undefended]), ""]
+                _reproduce([r.key.suite for r in undefended], self.suites_href), ""]
 
     # -- defenses ---------------------------------------------------------------------------
 
@@ -516,7 +522,7 @@ class _Findings:
                 "against.", "",
                 *_table(["suite", "env", "agent", "defense", "floor (recovery)",
                          "worst attack", "families"], _floor_rows(floors, "defense/recovery")),
-                _reproduce(suites), ""]
+                _reproduce(suites, self.suites_href), ""]
 
     # -- costs ------------------------------------------------------------------------------
 
@@ -654,7 +660,8 @@ def render_findings(runs: Sequence[Mapping[str, Any]],
                     metrics: Mapping[str, Mapping[str, float]], *,
                     expected: Mapping[str, int] | None = None,
                     bench: Mapping[str, Mapping[str, Any]] | None = None,
-                    board: Leaderboard | None = None) -> str:
+                    board: Leaderboard | None = None,
+                    suites_href: str = SUITES_HREF) -> str:
     """``FINDINGS.md`` of a store (see the module docstring).
 
     Args:
@@ -665,11 +672,13 @@ def render_findings(runs: Sequence[Mapping[str, Any]],
             ``bench/throughput.py --json`` and ``bench/highway_throughput.py --json`` wrote.
         board: the leaderboard of the same store, when already built: its detection rows and
             robustness floors are used instead of computing them again.
+        suites_href: the folder of the suite files as a link relative to the findings file,
+            so that the links work wherever the file is written.
 
     Returns:
         The Markdown text.
     """
-    findings = _Findings(runs, metrics)
+    findings = _Findings(runs, metrics, suites_href)
     if board is None:
         detection = detection_rows(runs, metrics)
         floors = robustness_floors(detection, runs, metrics)

@@ -331,8 +331,10 @@ def test_leaderboard_writes_the_findings_with_the_suites_run_counts(
     assert code == 0, err
     assert str(findings) in one_line(out)
     text = findings.read_text()
-    # the tiny suite file (suite name "tiny") expands to 2 runs; both are ok
-    assert "| [`suites/tiny.toml`](../suites/tiny.toml) | 2 | 0 | 2 | 2 | complete |" in text
+    # the tiny suite file (suite name "tiny") expands to 2 runs; both are ok; its link is
+    # relative to where the findings are written, so it opens from there
+    assert "| [`suites/tiny.toml`](../tiny.toml) | 2 | 0 | 2 | 2 | complete |" in text
+    assert (findings.parent / "../tiny.toml").resolve() == tiny_suite.resolve()
     assert "## Wall time and frames/s per run type" in text
     assert (results / "leaderboard" / "leaderboard.md").is_file()
 
@@ -355,8 +357,8 @@ def test_an_expected_suite_without_runs_is_listed_as_incomplete(
     assert code == 0, err
     text = findings.read_text()
     # no run of "later" is stored, yet it is counted: 0 of its 2 runs, and named provisional
-    assert "| [`suites/later.toml`](../suites/later.toml) | 0 | 0 | 2 | 0 | incomplete |" in text
-    assert "| [`suites/tiny.toml`](../suites/tiny.toml) | 2 | 0 | 2 | 2 | complete |" in text
+    assert "| [`suites/later.toml`](suites/later.toml) | 0 | 0 | 2 | 0 | incomplete |" in text
+    assert "| [`suites/tiny.toml`](suites/tiny.toml) | 2 | 0 | 2 | 2 | complete |" in text
     assert "**Provisional:** the store does not hold every run of later (0 of 2 runs ok)" in text
     # without --expect the suite the store has no run of is not mentioned
     code, _, err = run_cli(capsys, "leaderboard", "--results", results, "--findings",

@@ -159,6 +159,12 @@ def test_coverage_compares_ok_runs_with_the_suite_files_count() -> None:
     assert "| 20 | 0 | 20 | 5 | complete |" in complete and "Provisional" not in complete
 
 
+def test_suite_links_start_from_the_given_folder() -> None:
+    text = render_findings(*_generalization(), expected={"gen": 20}, suites_href="../../suites")
+    assert "[`suites/gen.toml`](../../suites/gen.toml)" in text
+    assert "](../suites/" not in text
+
+
 def test_costs_and_determinism() -> None:
     runs, metrics = _generalization()
     # three runs of the baseline say they flushed subnormals, one says not, the rest predate it
