@@ -24,7 +24,7 @@ PAGE = f"suites/{SUITE}.html"
 """The suite page of SUITE, relative to the leaderboard folder."""
 EVIL = "evil<script>alert(1)</script>"
 HEADER = ["suite", "env", "agent", "attack", "defense", "metric", "n", "iqm", "ci_low",
-          "ci_high", "mean", "median", "runs_ok", "runs_total"]
+          "ci_high", "mean", "median", "runs_ok", "runs_total", "status"]
 
 
 def record(agent: str, seed: int, metrics: dict[str, float], status: str = "ok",
@@ -102,8 +102,8 @@ def test_markdown_and_csv_hold_the_exact_iqm(store: Store, tmp_path: Path) -> No
     rows = {(r["agent"], r["metric"]): r for r in reader}
     train = rows[("dqn-a", "return/train")]
     assert (train["n"], train["iqm"], train["mean"], train["median"]) == ("3", "20", "20", "20")
-    assert (train["runs_ok"], train["runs_total"], train["attack"], train["defense"]) == (
-        "3", "3", "none", "none")
+    assert (train["runs_ok"], train["runs_total"], train["status"], train["attack"],
+            train["defense"]) == ("3", "3", "ok", "none", "none")
     assert 10.0 <= float(train["ci_low"]) <= 20.0 <= float(train["ci_high"]) <= 30.0
     assert rows[(EVIL, "return/train")]["runs_total"] == "3"
 
