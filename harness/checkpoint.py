@@ -236,6 +236,10 @@ class LoopState:
     episode_returns: list[float] = field(default_factory=list)
     curves: list[tuple[int, str, float]] = field(default_factory=list)
     actions: list[np.ndarray] = field(default_factory=list)
+    # the periodic evaluation (``harness.runner.evaluate.PeriodicEval``): the frame of the
+    # next one and the seconds spent in those done (their points are in ``curves``)
+    next_eval: int = 0
+    eval_s: float = 0.0
 
     def to_state(self) -> dict[str, Any]:
         state = {f.name: _encode(getattr(self, f.name), f"LoopState.{f.name}")

@@ -104,6 +104,14 @@ TIER_SCALE: dict[str, float] = {"smoke": 0.02, "sanity": 0.2, "full": 1.0}
 TIER_MIN_FRAMES = 1_000
 
 
+DEFAULT_EVAL_LEVELS = 4
+"""Levels per side (train, test) of the periodic evaluation when ``eval_levels`` is unset."""
+
+# [budget] keys that hash only when set (the value here is their default), so a suite that
+# does not use them keeps the hash and run ids it had before they existed
+_LATER_BUDGET_KEYS: dict[str, Any] = {"eval_every": None, "eval_levels": DEFAULT_EVAL_LEVELS}
+
+
 class TierBudget(_Strict):
     """``[budget.tiers.<tier>]``: overrides of ``frames`` / ``eval_episodes`` for one tier."""
 
@@ -111,6 +119,9 @@ class TierBudget(_Strict):
     """Environment frames per run in this tier (default: scaled from ``[budget]``)."""
     eval_episodes: Annotated[int, Field(gt=0, le=1000)] | None = None
     """Greedy episodes per level in this tier (default: scaled from ``[budget]``)."""
+    eval_every: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
+    """Frames between periodic evaluations in this tier (default: ``[budget]``'s, scaled by
+    this tier's frames over ``[budget]``'s)."""
 
 
 class BudgetSection(_Strict):
@@ -125,7 +136,13 @@ class BudgetSection(_Strict):
     eval_episodes: Annotated[int, Field(gt=0, le=1000)] = 5
     """Greedy episodes per training and per test level at the end of training."""
     tiers: dict[Tier, TierBudget] = Field(default_factory=dict)
-    """Per-tier overrides (``smoke``, ``sanity``, ``full``) of ``frames`` / ``eval_episodes``."""
+    """Per-tier overrides (``smoke``, ``sanity``, ``full``) of ``frames`` / ``eval_episodes``
+    / ``eval_every``."""
+    eval_every: Annotated[int, Field(gt=0, le=100_000_000)] | None = None
+    """Frames between periodic greedy evaluations during training (the ``eval/*`` curves);
+    unset: none."""
+    eval_levels: Annotated[int, Field(gt=0, le=1000)] = DEFAULT_EVAL_LEVELS
+    """Training and test levels (each) of the periodic evaluation, a fixed seeded subset."""
 
 
 class ComponentRef(_Strict):
@@ -350,6 +367,9 @@ class DefenseSpec(ComponentSpec):
 class BudgetSpec(_Frozen):
     frames: int
     eval_episodes: int
+    # the periodic evaluation (None: off); both enter the run id only when it is on
+    eval_every: int | None = None
+    eval_levels: int | None = None
 
 
 class PluginSpec(_Frozen):
@@ -385,6 +405,8 @@ class RunSpec(_Frozen):
 
     def canonical_json(self) -> str:
         data = self.model_dump(mode="json", exclude={"plugins"})
+        if data["budget"]["eval_every"] is None:  # off: the spec of a run before it existed
+            del data["budget"]["eval_every"], data["budget"]["eval_levels"]
         return json.dumps(data, sort_keys=True, separators=(",", ":"))
 
     @property
@@ -499,16 +521,29 @@ class Suite:
             frames = min(frames, max(TIER_MIN_FRAMES, round(frames * TIER_SCALE[tier])))
             episodes = 1 if tier == "smoke" else episodes
         override = budget.tiers.get(tier, TierBudget())
+        frames = override.frames if override.frames is not None else frames
+        eval_every = override.eval_every
+        if eval_every is None and budget.eval_every is not None:
+            # as many evaluations in every tier: the interval scales with the frames
+            eval_every = max(1, round(budget.eval_every * frames / budget.frames))
         return BudgetSpec(
-            frames=override.frames if override.frames is not None else frames,
+            frames=frames,
             eval_episodes=(override.eval_episodes if override.eval_episodes is not None
-                           else episodes))
+                           else episodes),
+            eval_every=eval_every,
+            eval_levels=budget.eval_levels if eval_every is not None else None)
 
     def hashed_data(self) -> dict[str, Any]:
         """The validated suite as JSON data, as :meth:`suite_hash` hashes it."""
         data = self.model.model_dump(mode="json")
         if not data["suite"]["plugins"]:
             data["suite"].pop("plugins")
+        for key, default in _LATER_BUDGET_KEYS.items():
+            if data["budget"].get(key) == default:
+                data["budget"].pop(key)
+        for tier in data["budget"]["tiers"].values():
+            if tier.get("eval_every") is None:
+                tier.pop("eval_every", None)
         for env in data["env"]:
             # the narrowing keys hash only when set, so a suite that does not use them has
             # the hash it had before they existed (and keeps its committed baselines)
@@ -597,6 +632,7 @@ def _validate(data: Mapping[str, Any], file: Path) -> Suite:
         model = SuiteModel.model_validate(data)
     except ValidationError as exc:
         raise config_error_from_validation(exc, SuiteModel) from None
+    _check_eval_every(model.budget)
     providers = load_components(
         PluginRef(source, f"suite.plugins[{i}]", file.parent, file)
         for i, source in enumerate(model.suite.plugins))
@@ -717,6 +753,24 @@ def _matched_critic(ref: CriticRef, path: str) -> str | None:
                           f"a critic that can scale its widths for match_params_of: "
                           f"{', '.join(scalable)}")
     return ref.match_params_of
+
+
+def _check_eval_every(budget: BudgetSection) -> None:
+    """``eval_every`` (and each tier's) at most the frames of its tier, and only with a
+    ``[budget] eval_every`` to scale."""
+    for tier, override in budget.tiers.items():
+        if override.eval_every is not None and budget.eval_every is None:
+            raise ConfigError(f"budget.tiers.{tier}.eval_every", override.eval_every,
+                              "a tier's eval_every only with [budget] eval_every set")
+    if budget.eval_every is not None and budget.eval_every > budget.frames:
+        raise ConfigError("budget.eval_every", budget.eval_every,
+                          f"an integer in [1, frames = {budget.frames}]")
+    for tier, override in budget.tiers.items():
+        if override.eval_every is None or override.frames is None:
+            continue
+        if override.eval_every > override.frames:
+            raise ConfigError(f"budget.tiers.{tier}.eval_every", override.eval_every,
+                              f"an integer in [1, frames = {override.frames}] (the tier's)")
 
 
 def _check_agent_fits(agent: AgentSpec, envs: list[EnvSpec], path: str) -> None:

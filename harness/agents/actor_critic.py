@@ -42,7 +42,13 @@ from torchrl.envs.transforms import Transform
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import LossModule, SoftUpdate
 
-from harness.agents.dqn import DivergedError, DQNAgent, TrainStats, train_in_chunks
+from harness.agents.dqn import (
+    DivergedError,
+    DQNAgent,
+    Evaluator,
+    TrainStats,
+    train_in_chunks,
+)
 from harness.agents.replay import UniformReplayBuffer, stored_rows
 from harness.checkpoint import Checkpointer
 from harness.errors import ConfigError
@@ -371,7 +377,8 @@ class ActorCriticAgent(ABC):
 
     def train(self, envs: gym.vector.VectorEnv, *, seed: int,
               progress: ProgressFn | None = None, curve_points: int = 100,
-              checkpointer: Checkpointer | None = None) -> TrainStats:
+              checkpointer: Checkpointer | None = None,
+              evaluator: Evaluator | None = None) -> TrainStats:
         """Collect ``total_frames`` frames from ``envs`` and learn from the buffer with DQN's
         chunked loop (``harness.agents.dqn.train_in_chunks``).
 
@@ -381,6 +388,8 @@ class ActorCriticAgent(ABC):
             progress: called with the frame count about every 1% of the budget.
             curve_points: about how many points each learning curve gets.
             checkpointer: resumes from and saves checkpoints (``harness.checkpoint``).
+            evaluator: the periodic evaluation, or None (``train_in_chunks``).
         """
         return train_in_chunks(self, envs, seed=seed, progress=progress,
-                               curve_points=curve_points, checkpointer=checkpointer)
+                               curve_points=curve_points, checkpointer=checkpointer,
+                               evaluator=evaluator)

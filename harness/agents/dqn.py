@@ -250,11 +250,16 @@ class TrainStats:
     updates: int = 0
     train_s: float = 0.0
     regularizer_s: float = 0.0
+    # seconds in the periodic evaluation, which ``train_s`` leaves out
+    eval_s: float = 0.0
     episode_returns: list[float] = field(default_factory=list)
     curves: list[tuple[int, str, float]] = field(default_factory=list)
 
 
 ProgressFn = Callable[[int], None]
+Evaluator = Callable[[int], list[tuple[int, str, float]]]
+"""The periodic evaluation (``harness.runner.evaluate.PeriodicEval``): called with the frame
+count, returns curve points; its ``every`` attribute is the interval in frames."""
 
 
 @AGENTS.register("dqn", config=DQNConfig)
@@ -481,7 +486,8 @@ class DQNAgent:
 
     def train(self, envs: gym.vector.VectorEnv, *, seed: int,
               progress: ProgressFn | None = None, curve_points: int = 100,
-              checkpointer: Checkpointer | None = None) -> TrainStats:
+              checkpointer: Checkpointer | None = None,
+              evaluator: Evaluator | None = None) -> TrainStats:
         """Collect ``total_frames`` frames from ``envs`` and learn from the buffer
         (:func:`train_in_chunks`).
 
@@ -492,9 +498,11 @@ class DQNAgent:
             progress: called with the frame count about every 1% of the budget.
             curve_points: about how many points each learning curve gets.
             checkpointer: resumes from and saves checkpoints (``harness.checkpoint``).
+            evaluator: the periodic evaluation, or None (:func:`train_in_chunks`).
         """
         stats = train_in_chunks(self, envs, seed=seed, progress=progress,
-                                curve_points=curve_points, checkpointer=checkpointer)
+                                curve_points=curve_points, checkpointer=checkpointer,
+                                evaluator=evaluator)
         stats.regularizer_s = self.regularizers.seconds
         return stats
 
@@ -580,7 +588,8 @@ class _Chunk:
 
 def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
                     progress: ProgressFn | None = None, curve_points: int = 100,
-                    checkpointer: Checkpointer | None = None) -> TrainStats:
+                    checkpointer: Checkpointer | None = None,
+                    evaluator: Evaluator | None = None) -> TrainStats:
     """The training loop of every agent: collect ``agent.total_frames`` frames, learn.
 
     Frames are collected in chunks of ``collect_frames``, written to the buffer in one
@@ -601,6 +610,9 @@ def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
         curve_points: about how many points each learning curve gets.
         checkpointer: when given, training resumes from its checkpoint if there is one
             (the envs replay the recorded actions) and saves one at its interval.
+        evaluator: when given, called after the first chunk that reaches each multiple of
+            ``evaluator.every`` frames; its points join the curves, and its time is left out
+            of ``train_s`` (it is ``eval_s``). It must not touch the RNGs training draws from.
 
     Raises:
         CheckpointError: a checkpoint that cannot be used, or envs that do not replay to it.
@@ -613,7 +625,8 @@ def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
     obs, _ = envs.reset(seed=seed)
     loop = checkpointer.load(agent) if checkpointer is not None else None
     if loop is None:
-        loop = LoopState(next_curve=curve_every, episode_return=np.zeros(num_envs))
+        loop = LoopState(next_curve=curve_every, episode_return=np.zeros(num_envs),
+                         next_eval=evaluator.every if evaluator is not None else 0)
     else:
         obs = _replay(envs, loop)
     record_actions = checkpointer is not None and checkpointer.every_frames > 0
@@ -658,12 +671,19 @@ def train_in_chunks(agent: Any, envs: gym.vector.VectorEnv, *, seed: int,
             loop.next_curve += curve_every
             if progress is not None:
                 progress(frames)
+        if evaluator is not None and frames >= loop.next_eval:
+            began = time.perf_counter()
+            loop.curves.extend(evaluator(frames))
+            spent = time.perf_counter() - began
+            loop.eval_s += spent
+            start += spent   # train_s counts training only
+            loop.next_eval = (frames // evaluator.every + 1) * evaluator.every
         if checkpointer is not None and frames < total and checkpointer.due(frames):
             loop.frames, loop.observation = frames, obs
             loop.train_s = time.perf_counter() - start
             checkpointer.save(agent, loop)
     return TrainStats(frames=frames, updates=agent.updates_done,
-                      train_s=time.perf_counter() - start,
+                      train_s=time.perf_counter() - start, eval_s=loop.eval_s,
                       episode_returns=loop.episode_returns, curves=loop.curves)
 
 

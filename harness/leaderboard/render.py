@@ -21,8 +21,8 @@ from harness.leaderboard.ranking import (
     AT_CHANCE, auroc_at_chance, return_at_chance, with_arrow,
 )
 from harness.leaderboard.tables import (
-    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, LEARNING_CURVE, Cell, CurveBand, Leaderboard,
-    Section, rate_bands,
+    BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, EVAL_RETURN_CURVES, LEARNING_CURVE, Cell,
+    CurveBand, Leaderboard, Section, rate_bands,
 )
 from harness.stats import Summary
 
@@ -429,6 +429,13 @@ def _section_plots(section: Section) -> list[str]:
     plots = [*svg.small_multiples(curves, f"Learning curves ({LEARNING_CURVE}): {title}"),
              svg.dumbbell_chart(dumbbells, f"Train vs test return (IQM, {CI_LEVEL:.0%} CI): "
                                            f"{title}")]
+    evaluated = [(f"{cell.key.label} / {name.rsplit('/', 1)[-1]} levels", band)
+                 for cell in section.cells for name, band in cell.eval_curves]
+    if evaluated:
+        # beside the learning curve: the greedy return on train and on held-out levels
+        plots[-1:-1] = svg.small_multiples(
+            evaluated, f"Evaluation curves (greedy {', '.join(EVAL_RETURN_CURVES)}; seed "
+                       f"mean, min-max band): {title}", y_label="greedy episode return")
     if section.attacked_cells:
         plots += svg.small_multiples(
             rate_bands(section), f"Test return vs poisoning rate (IQM, {CI_LEVEL:.0%} CI): "

@@ -25,6 +25,9 @@ if TYPE_CHECKING:  # generalization.py, detection.py, aggregates.py build on thi
 
 LEARNING_CURVE = "train/episode_return"
 """The curve drawn as the learning curve (step = environment frames)."""
+EVAL_RETURN_CURVES = ("eval/return/train", "eval/return/test")
+"""The periodic greedy evaluation's curves drawn beside the learning curve (budget
+``eval_every``; harness/runner/evaluate.py)."""
 
 HEADLINE_METRICS = (
     "return/train", "return/test", "gap", "gap/normalized", "return/test/cvar10",
@@ -112,6 +115,8 @@ class Cell:
         metrics: ``(name, summary)`` pairs sorted by name, for every metric of any run.
         failed: runs with status ``failed`` or ``diverged``, sorted by seed.
         curve: the learning curve of the ok runs, or None when they logged none.
+        eval_curves: ``(name, band)`` of each of :data:`EVAL_RETURN_CURVES` the ok runs
+            logged (runs with ``eval_every``), in that order.
     """
 
     key: CellKey
@@ -120,6 +125,7 @@ class Cell:
     metrics: tuple[tuple[str, Summary], ...]
     failed: tuple[FailedRun, ...]
     curve: CurveBand | None
+    eval_curves: tuple[tuple[str, CurveBand], ...] = ()
 
     def metric(self, name: str) -> Summary | None:
         """The summary of ``name``, or None when no run of the cell has it."""
@@ -303,10 +309,11 @@ def curve_band(
 
 def _learning_curve(
     runs: Sequence[Mapping[str, Any]], curves: Mapping[str, Sequence[tuple[int, str, float]]],
+    curve: str = LEARNING_CURVE,
 ) -> CurveBand | None:
     per_seed = [
         [(step, value) for step, name, value in curves.get(run["run_id"], ())
-         if name == LEARNING_CURVE]
+         if name == curve]
         for run in runs if run["status"] == "ok"]
     return curve_band([sorted(points) for points in per_seed])
 
@@ -334,7 +341,9 @@ def build_cells(
             runs_total=len(members),
             metrics=summarize_metrics(members, metrics),
             failed=failed_runs(members),
-            curve=_learning_curve(members, curves)))
+            curve=_learning_curve(members, curves),
+            eval_curves=tuple((name, band) for name in EVAL_RETURN_CURVES
+                              if (band := _learning_curve(members, curves, name)) is not None)))
     return tuple(cells)
 
 

@@ -23,9 +23,12 @@ SECURITY_METRICS = (
       for field in ATTACK_FIELDS
       for kind in ("delta_mean", "delta_max", "changed")),
 )
+# cost/eval_s: the final greedy evaluation; cost/eval_curve_s: the periodic one during training
+# (budget eval_every, harness/runner/evaluate.py PeriodicEval), which cost/train_s and
+# cost/frames_per_s leave out
 COST_METRICS = ("q/overestimation", "td/clean", "cost/wall_s", "cost/frames_per_s", "cost/train_s",
-                "cost/eval_s", "cost/regularizer_s", "cost/monitor_s", "critic/parameters",
-                "critic/parameters_target", "critic/width_scale")
+                "cost/eval_s", "cost/eval_curve_s", "cost/regularizer_s", "cost/monitor_s",
+                "critic/parameters", "critic/parameters_target", "critic/width_scale")
 DETECTOR_METRICS = ("auroc", "auprc", "tpr@1%fpr", "tpr@0.1%fpr", "pcr", "delay_frames",
                     "prevalence", "scan_s", "online_s")
 

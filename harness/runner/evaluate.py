@@ -2,17 +2,21 @@
 
 The greedy policy comes from the agent: :func:`greedy_policy` returns the agent's own
 ``greedy_actions`` when it defines one (agents for continuous actions), and the argmax of its
-``q_values`` otherwise (DQN on discrete actions).
+``q_values`` otherwise (DQN on discrete actions). :class:`PeriodicEval` is the evaluation that
+training runs every ``eval_every`` frames.
 """
 
 from __future__ import annotations
 
+import random
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from harness.envs import Level
 
@@ -123,3 +127,67 @@ def evaluate_levels(make_env: Callable[[Level], gym.Env], levels: Sequence[Level
         env.close()
     return EvalResult(returns.reshape(shape), discounted.reshape(shape), successes.reshape(shape),
                       q_start.reshape(shape), steps, crashes.reshape(shape))
+
+
+EVAL_CURVES = ("eval/return/train", "eval/return/test", "eval/success/train", "eval/success/test")
+"""The periodic evaluation's curves (step = environment frames): mean greedy return, and
+success rate on families with success, on the fixed train- and test-level subsets."""
+
+
+class PeriodicEval:
+    """The greedy evaluation that training runs every ``eval_every`` frames (``[budget]
+    eval_every``), as RL Zoo's ``EvalCallback``: ``episodes`` episodes on each of a fixed,
+    seeded subset of at most ``levels`` training and ``levels`` test levels, from the same
+    start states every time.
+
+    Calling it with the frame count returns that evaluation's curve points. It leaves every
+    global RNG (python, numpy, torch) as it found them and the agent's networks in the mode
+    they were in, so training goes on as it would have without it.
+
+    Attributes:
+        every: frames between evaluations.
+        seconds: wall time spent in evaluations by this object.
+    """
+
+    def __init__(self, split: Any, policy: Policy, *, every: int, levels: int, episodes: int,
+                 seed: int, gamma: float, subset_seed: int) -> None:
+        self.every = every
+        self.seconds = 0.0
+        self._split, self._policy = split, policy
+        self._episodes, self._seed, self._gamma = episodes, seed, gamma
+        self._levels = {name: _subset(pool, levels, subset_seed + k)
+                        for k, (name, pool) in enumerate((("train", split.train),
+                                                          ("test", split.test)))}
+
+    @property
+    def levels(self) -> dict[str, list[Level]]:
+        """The evaluated levels per side, ``{"train": [...], "test": [...]}``."""
+        return {name: list(levels) for name, levels in self._levels.items()}
+
+    def __call__(self, frames: int) -> list[tuple[int, str, float]]:
+        start = time.perf_counter()
+        python_state, numpy_state = random.getstate(), np.random.get_state()
+        points = []
+        try:
+            with torch.random.fork_rng(devices=[]):
+                for name, levels in self._levels.items():
+                    result = evaluate_levels(self._split.make_env, levels, self._episodes,
+                                             self._seed, self._gamma, policy=self._policy)
+                    points.append((frames, f"eval/return/{name}", float(np.mean(result.returns))))
+                    if self._split.has_success:
+                        points.append((frames, f"eval/success/{name}",
+                                       float(np.mean(result.successes))))
+        finally:
+            random.setstate(python_state)
+            np.random.set_state(numpy_state)
+            self.seconds += time.perf_counter() - start
+        return points
+
+
+def _subset(levels: Sequence[Level], size: int, seed: int) -> list[Level]:
+    """``size`` of ``levels`` drawn without replacement by ``seed``, in their split order (all
+    of them when there are no more)."""
+    if len(levels) <= size:
+        return list(levels)
+    keep = np.random.default_rng(seed).choice(len(levels), size, replace=False)
+    return [levels[i] for i in sorted(keep)]

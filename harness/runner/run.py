@@ -31,7 +31,7 @@ from harness.runner.detection import (
     build_monitor,
     run_detection_metrics,
 )
-from harness.runner.evaluate import evaluate_levels, greedy_policy
+from harness.runner.evaluate import PeriodicEval, evaluate_levels, greedy_policy
 from harness.runner.security import (
     build_attack,
     clean_transitions,
@@ -39,7 +39,7 @@ from harness.runner.security import (
     probe_observations,
     run_security_metrics,
 )
-from harness.suite import RunSpec, package_versions
+from harness.suite import DEFAULT_EVAL_LEVELS, RunSpec, package_versions
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 _TRAIN_SEED_BLOCK = 0
 _EVAL_SEED_BLOCK = 1_000_000_007
 _RANDOM_SEED_BLOCK = 2_000_000_011
+_CURVE_SEED_BLOCK = 3_000_000_019   # the periodic evaluation's start states
 
 ATTENTION_PROBE_STATES = 256
 """At most this many probe states for ``attention/mean`` (a fixed, seeded set per run)."""
@@ -187,9 +188,12 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
         agent.attach_attack(attack)
     monitor = build_monitor(spec, agent)
     envs = _training_envs(split, agent.config.num_envs)
+    periodic = _periodic_eval(spec, split, agent)
     try:
+        # only a run with eval_every passes an evaluator (a plugin agent's train may not take it)
         stats = agent.train(envs, seed=spec.seed * 1000 + _TRAIN_SEED_BLOCK, progress=progress,
-                            checkpointer=checkpointer)
+                            checkpointer=checkpointer,
+                            **({"evaluator": periodic} if periodic is not None else {}))
     finally:
         envs.close()
     eval_start = time.perf_counter()
@@ -217,7 +221,23 @@ def _train_and_evaluate(spec: RunSpec, progress: ProgressFn | None, models_dir: 
         "cost/frames_per_s": stats.frames / stats.train_s if stats.train_s > 0 else float("nan"),
         "cost/wall_s": time.perf_counter() - wall_start,
     })
+    if periodic is not None:
+        metrics["cost/eval_curve_s"] = stats.eval_s
     return metrics, stats.curves, arrays
+
+
+def _periodic_eval(spec: RunSpec, split: Split, agent: Any) -> PeriodicEval | None:
+    """The evaluation every ``eval_every`` frames of training, or None when the budget has
+    none: ``eval_episodes`` greedy episodes on each of ``eval_levels`` training and test
+    levels, drawn by the level seed (the same levels for every run of the env)."""
+    budget = spec.budget
+    if budget.eval_every is None:
+        return None
+    return PeriodicEval(split, greedy_policy(agent), every=budget.eval_every,
+                        levels=budget.eval_levels or DEFAULT_EVAL_LEVELS,
+                        episodes=budget.eval_episodes,
+                        seed=spec.seed * 1000 + _CURVE_SEED_BLOCK, gamma=agent.config.gamma,
+                        subset_seed=spec.env.level_seed)
 
 
 def _build_agent(spec: RunSpec, split: Split) -> tuple[Any, dict[str, float]]:
