@@ -85,6 +85,15 @@ BAD_INPUTS = [
                  id="zero-seeds"),
     pytest.param('frames = 400', 'frmes = 400', "budget.frmes", "did you mean 'frames'",
                  id="misspelled-required-key"),
+    pytest.param("frames = 400", "frames = 400\neval_every = 0", "budget.eval_every",
+                 "given 0", id="eval-every-zero"),
+    pytest.param("frames = 400", "frames = 400\neval_every = -100", "budget.eval_every",
+                 "given -100", id="eval-every-negative"),
+    pytest.param("frames = 400", "frames = 400\neval_every = 401", "budget.eval_every",
+                 "[1, frames = 400]", id="eval-every-above-frames"),
+    pytest.param("frames = 400", "frames = 400\n[budget.tiers.smoke]\neval_every = 10",
+                 "budget.tiers.smoke.eval_every", "with [budget] eval_every set",
+                 id="tier-eval-every-without-budget-one"),
 ]
 
 
