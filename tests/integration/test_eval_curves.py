@@ -137,3 +137,44 @@ def test_a_suite_without_eval_every_keeps_its_hash_and_run_ids() -> None:
     seed0 = [s for s in expand(suite, "smoke") if s.seed == 0]
     assert [s.run_id for s in seed0] == ["4317d5aca472e154a7a7"]
     assert "eval_every" not in seed0[0].canonical_json()
+
+
+POINT_REACH = """
+[suite]
+name = "evalcurves-continuous"
+seeds = [0]
+
+[budget]
+frames = 256
+eval_episodes = 1
+{eval_every}
+
+[[env]]
+id = "fake/point-reach"
+split = "iid"
+train_levels = 3
+test_levels = 2
+
+[[agent]]
+name = "{agent}"
+id = "{agent}"
+params = {{ learning_starts = 32, batch_size = 16, num_envs = 4, collect_frames = 32, train_every_frames = 4 }}
+critic = {{ id = "mlp", params = {{ hidden = [16] }} }}
+"""
+
+
+@pytest.mark.parametrize("agent", ["sac", "td3", "dqn"])
+def test_continuous_agents_get_eval_curves_and_train_as_without_them(
+        agent: str, tmp_path: Path) -> None:
+    def spec(eval_every: str) -> RunSpec:
+        path = tmp_path / f"{agent}-{bool(eval_every)}.toml"
+        path.write_text(POINT_REACH.format(agent=agent, eval_every=eval_every))
+        return expand(load_suite(path))[0]
+
+    with_eval, plain = run_one(spec("eval_every = 64")), run_one(spec(""))
+    assert with_eval.status == plain.status == "ok", with_eval.error
+    points = eval_points(with_eval.curves)
+    assert [s for s, _ in points["eval/return/train"]] == [64, 128, 192, 256]
+    assert [s for s, _ in points["eval/return/test"]] == [64, 128, 192, 256]
+    assert deterministic(with_eval.metrics) == deterministic(plain.metrics)
+    assert [c for c in with_eval.curves if not c[1].startswith("eval/")] == plain.curves
