@@ -161,6 +161,10 @@ def _add_execution_options(parser: argparse.ArgumentParser) -> None:
                        help="save each run's training state every FRAMES frames under "
                             "RESULTS/checkpoints/; an unfinished run resumes from its "
                             "checkpoint exactly (0: never; default: 10000)")
+    group.add_argument("--logger", action="append", default=[], metavar="BACKEND:TARGET",
+                       help="also stream each run, once stored, to a TorchRL logger: "
+                            "csv:DIR, tensorboard:DIR, wandb:PROJECT or mlflow:URI "
+                            "(repeatable; the store stays the source of truth)")
 
 
 ONLY_KEYS = ("env", "agent", "attack", "defense", "seed")
@@ -281,6 +285,13 @@ def _execution_options(args: argparse.Namespace) -> dict[str, Any]:
             raise _OptionError("--workers: given with --address; allowed: without it (the "
                                "cluster's own CPUs decide; use --cpus-per-run)")
         options["address"] = args.address
+    if args.logger:
+        from harness.runner.loggers import LoggerOptionError, parse_logger_targets
+
+        try:
+            options["loggers"] = parse_logger_targets(args.logger)
+        except LoggerOptionError as exc:
+            raise _OptionError(str(exc)) from None
     return options
 
 

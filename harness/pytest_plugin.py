@@ -76,6 +76,13 @@ class BellwetherState:
         self.workers: int | None = opt.bellwether_workers
         self.checkpoint_every: int | None = opt.bellwether_checkpoint_every
         self.underpowered: str = opt.bellwether_underpowered
+        from harness.runner.loggers import LoggerOptionError, parse_logger_targets
+
+        try:
+            self.loggers = parse_logger_targets(opt.bellwether_logger, "--bellwether-logger",
+                                                base=root)
+        except LoggerOptionError as exc:
+            raise pytest.UsageError(str(exc)) from None
         self.shard: tuple[int, int] | None = None
         if opt.bellwether_shard is not None:
             from harness.runner.shard import parse_shard
@@ -142,7 +149,7 @@ class BellwetherState:
         extra = ({} if self.checkpoint_every is None
                  else {"checkpoint_every": self.checkpoint_every})
         outcome = run_suite(specs, self.store, executor=self.executor, workers=self.workers,
-                            **extra)
+                            loggers=self.loggers, **extra)
         log.info("bellwether: %s", outcome.summary())
         missing = {run_id for ids in outcome.unavailable.values() for run_id in ids}
         return outcome, collect_runs([s for s in specs if s.run_id not in missing], self.store)
@@ -202,6 +209,11 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                          "fail if one of those runs failed and are skipped otherwise (decide "
                          "them without this option on the shards' results merged with "
                          "'bellwether merge')")
+    group.addoption("--bellwether-logger", action="append", default=[],
+                    metavar="BACKEND:TARGET",
+                    help="also stream each run, once stored, to a TorchRL logger: csv:DIR, "
+                         "tensorboard:DIR, wandb:PROJECT or mlflow:URI (repeatable; DIR "
+                         "relative to the invocation folder)")
     group.addoption("--bellwether-underpowered", choices=UNDERPOWERED_CHOICES, default="skip",
                     help="an underpowered gate cell is skipped with its reason, or fails "
                          "(default: skip)")

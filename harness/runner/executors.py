@@ -53,6 +53,7 @@ from harness.plugins import load_components
 from harness.registry import ENVS, load_builtin_components
 from harness.runner.claims import ClaimQueue, RunClaims
 from harness.runner.detection import derive_detection_metrics
+from harness.runner.loggers import LoggerTarget, stream_record
 from harness.runner.progress import (
     DEFAULT_PROGRESS_INTERVAL_S,
     ProgressDisplay,
@@ -244,7 +245,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
               checkpoint_every: int = DEFAULT_CHECKPOINT_FRAMES,
               rerun_before: datetime | None = None,
               wait_for_others: bool = False,
-              progress_interval_s: float | None = None) -> SuiteOutcome:
+              progress_interval_s: float | None = None,
+              loggers: Sequence[LoggerTarget] = ()) -> SuiteOutcome:
     """Run every unfinished spec and write each record to ``store`` as it finishes.
 
     Specs whose env family needs an extra that is not installed are not run; the outcome
@@ -283,6 +285,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             and resume them from their checkpoints), instead of leaving them to it.
         progress_interval_s: seconds between plain progress lines; default
             ``BELLWETHER_PROGRESS_INTERVAL_S`` (read only with a ``console``) or 30.
+        loggers: TorchRL loggers that get a copy of each run once it is stored
+            (``harness.runner.loggers``); one that fails only logs a warning.
 
     Raises:
         ValueError: an unknown executor or an option it does not take, or a progress
@@ -324,8 +328,8 @@ def run_suite(specs: Sequence[RunSpec], store: Store, *, executor: str = "proces
             outcome.running_elsewhere = queue.running_elsewhere
             outcome.done_elsewhere = queue.done_elsewhere
             try:
-                _run_todo(queue, _Driver(store, outcome, display, checkpoints, claims), files,
-                          options)
+                _run_todo(queue, _Driver(store, outcome, display, checkpoints, claims,
+                                         tuple(loggers)), files, options)
             except KeyboardInterrupt:
                 settled = ({r.run_id for r in outcome.records} | set(queue.done_elsewhere)
                            | set(queue.running_elsewhere))
@@ -404,12 +408,14 @@ class _Driver:
 
     def __init__(self, store: Store, outcome: SuiteOutcome, display: ProgressDisplay,
                  checkpoints: CheckpointPolicy | None = None,
-                 claims: RunClaims | None = None) -> None:
+                 claims: RunClaims | None = None,
+                 loggers: Sequence[LoggerTarget] = ()) -> None:
         self.store = store
         self.outcome = outcome
         self.display = display
         self.checkpoints = checkpoints
         self.claims = claims
+        self.loggers = loggers
 
     def finish(self, record: RunRecord) -> None:
         """Write ``record``; a Ctrl-C meanwhile waits until the store and the outcome agree.
@@ -417,7 +423,8 @@ class _Driver:
         The checkpoint of a run stored ``ok`` is deleted after the write (a kill between the
         two leaves a checkpoint that nothing resumes: ok runs are skipped); a failed run
         keeps its checkpoint, so its retry resumes from it. The run's claim is released
-        last, once its record and checkpoint are as they stay."""
+        last, once its record and checkpoint are as they stay; then the loggers get a copy
+        of the stored record."""
         with _sigint_deferred():
             self.store.write_record(record)
             self.outcome.records.append(record)
@@ -426,6 +433,7 @@ class _Driver:
         if self.claims is not None:
             self.claims.release(record.run_id)
         self.display.done(record)
+        stream_record(record, self.loggers)
 
 
 @contextmanager
