@@ -9,7 +9,7 @@ import sys
 # Bellwether's own optional backends. ray and mujoco are not listed: torchrl 0.15 itself imports
 # them whenever they are installed (torchrl.data's Ray replay buffer, torchrl.envs.custom's
 # MuJoCo envs), so their presence says nothing about Bellwether's imports.
-OPTIONAL = ("highway_env", "metaworld")
+OPTIONAL = ("highway_env", "metaworld", "tensorboard", "wandb", "mlflow")
 
 
 def test_importing_harness_does_not_import_optional_backends() -> None:
