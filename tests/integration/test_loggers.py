@@ -94,15 +94,22 @@ def test_csv_from_worker_processes_and_two_loggers(tiny_suite: Path, tmp_path: P
     assert_csv_matches_store(tmp_path / "b", results)
 
 
-def test_a_rerun_replaces_the_runs_csv_copy(tiny_suite: Path, tmp_path: Path,
-                                            capsys) -> None:  # noqa: ANN001
+def test_skipped_runs_are_not_streamed_and_a_rerun_replaces_the_copy(
+        tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
     results, logs = tmp_path / "results", tmp_path / "csv"
     argv = ["run", tiny_suite, "--results", results, "--executor", "serial",
-            "--no-leaderboard", "--quiet", "--logger", f"csv:{logs}"]
-    assert run_cli(capsys, *argv)[0] == 0
-    code, out, err = run_cli(capsys, *argv, "--rerun-before", "2999-01-01")
+            "--no-leaderboard", "--quiet"]
+    assert run_cli(capsys, *argv, "--logger", f"csv:{logs}")[0] == 0
+    code, out, _ = run_cli(capsys, *argv, "--logger", f"csv:{tmp_path / 'later'}")
+    assert code == 0 and "2 skipped (finished earlier)" in out
+    assert not (tmp_path / "later").exists()
+    marker = next(logs.iterdir()) / "left-from-the-first-run"
+    marker.write_text("x")
+    code, out, err = run_cli(capsys, *argv, "--logger", f"csv:{logs}", "--rerun-before",
+                             "2999-01-01")
     assert code == 0, err
-    assert "2 rerun" in out or "rerun" in out
+    assert "2 rerun (had finished before the rerun time)" in out
+    assert not marker.exists()
     assert_csv_matches_store(logs, results)  # one point per metric, not two
 
 
