@@ -83,6 +83,7 @@ class LoggerBackend:
     local_dir: bool = False
     """TARGET is a local folder holding one folder per experiment (replaced on restream)."""
     after_close: Callable[[], None] | None = None
+    """Called after the logger's ``shutdown``, for what that leaves open."""
 
 
 LOGGER_BACKENDS: dict[str, LoggerBackend] = {b.name: b for b in (
