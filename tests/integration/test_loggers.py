@@ -94,6 +94,18 @@ def test_csv_from_worker_processes_and_two_loggers(tiny_suite: Path, tmp_path: P
     assert_csv_matches_store(tmp_path / "b", results)
 
 
+@pytest.mark.slow  # Ray's start and its workers' imports
+@pytest.mark.timeout(300)
+def test_csv_from_ray_tasks(tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    pytest.importorskip("ray", reason="the 'ray' extra is not installed")
+    results = tmp_path / "results"
+    code, _, err = run_cli(capsys, "run", tiny_suite, "--results", results, "--executor",
+                           "ray", "--workers", "2", "--no-leaderboard", "--quiet",
+                           "--logger", f"csv:{tmp_path / 'csv'}")
+    assert code == 0, err
+    assert_csv_matches_store(tmp_path / "csv", results)
+
+
 def test_skipped_runs_are_not_streamed_and_a_rerun_replaces_the_copy(
         tiny_suite: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
     results, logs = tmp_path / "results", tmp_path / "csv"
