@@ -83,7 +83,8 @@ class LoggerBackend:
     local_dir: bool = False
     """TARGET is a local folder holding one folder per experiment (replaced on restream)."""
     after_close: Callable[[], None] | None = None
-    """Called after the logger's ``shutdown``, for what that leaves open."""
+    """Called after each run's logger is shut down (or failed to open), for what
+    ``shutdown`` leaves open."""
 
 
 LOGGER_BACKENDS: dict[str, LoggerBackend] = {b.name: b for b in (
@@ -222,22 +223,22 @@ def _stream(target: LoggerTarget, record: RunRecord) -> None:
     backend = target.backend
     if backend.local_dir:  # a rerun's record replaces the copy of the old one
         shutil.rmtree(Path(target.target) / name, ignore_errors=True)
-    logger = backend.open(name, target.target)
     try:
-        logger.log_hparams(run_hparams(record))
-        if record.metrics:
-            logger.log_metrics(_as_stored(record.metrics))
-        by_step: dict[int, dict[str, float]] = {}
-        for step, curve, value in record.curves:
-            by_step.setdefault(int(step), {})[curve] = value
-        for step in sorted(by_step):
-            logger.log_metrics(_as_stored(by_step[step]), step=step)
-    finally:
+        logger = backend.open(name, target.target)
         try:
-            logger.shutdown()
+            logger.log_hparams(run_hparams(record))
+            if record.metrics:
+                logger.log_metrics(_as_stored(record.metrics))
+            by_step: dict[int, dict[str, float]] = {}
+            for step, curve, value in record.curves:
+                by_step.setdefault(int(step), {})[curve] = value
+            for step in sorted(by_step):
+                logger.log_metrics(_as_stored(by_step[step]), step=step)
         finally:
-            if backend.after_close is not None:
-                backend.after_close()
+            logger.shutdown()
+    finally:  # also when opening failed halfway, so that the next run can start
+        if backend.after_close is not None:
+            backend.after_close()
 
 
 def stream_record(record: RunRecord, targets: Sequence[LoggerTarget]) -> None:

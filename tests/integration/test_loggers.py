@@ -192,13 +192,14 @@ def test_a_bad_value_exits_2_with_a_located_message(command: str, value: str, me
     assert not results.exists()
 
 
+@pytest.mark.parametrize("method", ["log_scalar", "_create_experiment"])
 def test_a_logger_that_raises_does_not_fail_or_lose_the_run(
-        tiny_suite: Path, tmp_path: Path, capsys, caplog: pytest.LogCaptureFixture,  # noqa: ANN001
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    def log_scalar(self: CSVLogger, name: str, value: float, step: int | None = None) -> None:
+        method: str, tiny_suite: Path, tmp_path: Path, capsys,  # noqa: ANN001
+        caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    def fail(self: CSVLogger, *args: object, **kwargs: object) -> None:
         raise OSError("disk full (from the test)")
 
-    monkeypatch.setattr(CSVLogger, "log_scalar", log_scalar)
+    monkeypatch.setattr(CSVLogger, method, fail)  # when logging, or already when opening
     results = tmp_path / "results"
     with caplog.at_level(logging.WARNING, logger="harness.runner.loggers"):
         code, out, err = run_cli(capsys, "run", tiny_suite, "--results", results,
