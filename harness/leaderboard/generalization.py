@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from harness.envs.frozenlake import CHANNELS as FROZENLAKE_CHANNELS
 from harness.leaderboard.tables import (
     BOOTSTRAP_REPS, BOOTSTRAP_SEED, CI_LEVEL, CellKey, agent_of, cell_key, spec_of,
 )
@@ -37,6 +38,9 @@ TOKEN_NAMES = {"gymnasium/cartpole-physics": ("cart position", "cart velocity", 
                                               "pole angular velocity")}
 """Env family -> the name of each feature of its flat observation (Gymnasium's CartPole
 order), so a ``token_attention`` heatmap says which feature a token is."""
+GRID_PLANES = {"gymnasium/frozenlake-maps": FROZENLAKE_CHANNELS}
+"""Env family -> the planes of its one-hot grid observation (plane-major, cells row by row),
+so a ``token_attention`` heatmap says which plane and which grid cell a token is."""
 NEAREST_FIRST_FAMILIES = ("highway/",)
 """Env family prefixes whose entity rows are the ego, then the other vehicles nearest first
 (highway-env's ``Kinematics`` with ``order = "sorted"``)."""
@@ -116,8 +120,21 @@ def row_labels(critic_id: str, rows: int, env_id: str = "") -> tuple[str, ...]:
             return tuple("row 0 (ego vehicle)" if i == 0 else
                          f"row {i} (vehicle, {_ordinal(i)} nearest)" for i in range(rows))
         return tuple(f"row {i} (ego)" if i == 0 else f"row {i}" for i in range(rows))
-    names = TOKEN_NAMES.get(env_id, ())
+    names = TOKEN_NAMES.get(env_id, ()) or _grid_token_names(GRID_PLANES.get(env_id, ()), rows)
     return tuple(f"token {i} ({names[i]})" if len(names) == rows else f"token {i}"
+                 for i in range(rows))
+
+
+def _grid_token_names(planes: Sequence[str], rows: int) -> tuple[str, ...]:
+    """``<plane> r,c`` of each token of a plane-major one-hot grid of a square map; empty when
+    ``rows`` is not planes × a square number of cells."""
+    if not planes or rows % len(planes):
+        return ()
+    cells = rows // len(planes)
+    side = int(round(cells ** 0.5))
+    if side * side != cells:
+        return ()
+    return tuple(f"{planes[i // cells]} {i % cells // side},{i % cells % side}"
                  for i in range(rows))
 
 

@@ -313,4 +313,10 @@ def test_attention_rows_are_named_after_the_env_familys_entities_and_features() 
     # an unknown family, or a feature count that does not match, keeps the plain indices
     assert row_labels("token_attention", 2, "fake/other") == ("token 0", "token 1")
     assert row_labels("token_attention", 5, "gymnasium/cartpole-physics")[4] == "token 4"
+    # FrozenLake's one-hot grid: 4 planes of a 4x4 map, plane-major, cells row by row
+    grid = row_labels("token_attention", 64, "gymnasium/frozenlake-maps")
+    assert (grid[0], grid[5], grid[16], grid[63]) == (
+        "token 0 (frozen_or_start 0,0)", "token 5 (frozen_or_start 1,1)", "token 16 (hole 0,0)",
+        "token 63 (agent 3,3)")
+    assert row_labels("token_attention", 12, "gymnasium/frozenlake-maps")[0] == "token 0"
     assert row_labels("ego_attention", 2, "fake/entities") == ("row 0 (ego)", "row 1")
