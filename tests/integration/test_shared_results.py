@@ -22,27 +22,13 @@ from harness.runner import run_suite
 from harness.store import STORE_FILENAME, Claim, Store
 from harness.suite import expand, load_suite
 
-SHARED = """
-[suite]
-name = "shared"
-seeds = [0, 1, 2, 3]
+from conftest import TINY_SUITE
 
-[budget]
-frames = 400
-eval_episodes = 1
+# the conftest's tiny suite with four seeds, so that two processes have runs to share
+SHARED = TINY_SUITE.replace('name = "tiny"', 'name = "shared"').replace(
+    "seeds = [0, 1]", "seeds = [0, 1, 2, 3]")
+assert 'name = "shared"' in SHARED and "seeds = [0, 1, 2, 3]" in SHARED
 
-[[env]]
-id = "fake/corridor"
-split = "iid"
-train_levels = 2
-test_levels = 2
-
-[[agent]]
-name = "dqn"
-id = "dqn"
-params = { learning_starts = 100, batch_size = 16, num_envs = 4 }
-critic = { id = "mlp", params = { hidden = [16] } }
-"""
 ATTACK = """
 [[attack]]
 id = "reward_flip"
