@@ -21,8 +21,8 @@ from harness.leaderboard.ranking import (
 )
 from harness.leaderboard.render import (
     CHANCE_NOTE, DETECTION_ID, DETECTION_TITLE, LEVELS_ID, LEVELS_TITLE, NO_RUNS, STYLE, TITLE,
-    MISSING, _describe_counts, _describe_statistics, _esc, _html_detection, _html_estimate,
-    _html_level_sweeps, _html_section, _html_section_id, _html_table, suite_pages,
+    MISSING, describe_counts, describe_statistics, esc, html_detection, html_estimate,
+    html_level_sweeps, html_section, html_section_id, html_table, suite_pages,
 )
 from harness.leaderboard.tables import CI_LEVEL, Cell, CurveBand, Leaderboard
 
@@ -65,8 +65,8 @@ def _page(title: str, content: Sequence[str]) -> str:
     return "\n".join([
         "<!DOCTYPE html>", '<html lang="en">', "<head>", '<meta charset="utf-8">',
         '<meta name="viewport" content="width=device-width, initial-scale=1">',
-        f"<title>{_esc(title)}</title>", f"<style>\n{STYLE}\n</style>", "</head>", "<body>",
-        f"<h1>{_esc(title)}</h1>", *content, f"<script>\n{SORT_SCRIPT}\n</script>", "</body>",
+        f"<title>{esc(title)}</title>", f"<style>\n{STYLE}\n</style>", "</head>", "<body>",
+        f"<h1>{esc(title)}</h1>", *content, f"<script>\n{SORT_SCRIPT}\n</script>", "</body>",
         "</html>", ""])
 
 
@@ -75,12 +75,12 @@ def _front_table(cells: Sequence[Cell], metric: str) -> list[str]:
     best = ranked(cells, metric)[:FRONT_ROWS]
     rows = [('<tr class="has-failed">' if cell.runs_ok < cell.runs_total else "<tr>")
             + f'<td class="num">{rank}</td>'
-            + "".join(f"<td>{_esc(v)}</td>" for v in (cell.key.env, cell.key.agent,
+            + "".join(f"<td>{esc(v)}</td>" for v in (cell.key.env, cell.key.agent,
                                                       cell.key.attack, cell.key.defense))
             + f'<td class="num">{cell.runs_ok}/{cell.runs_total}</td>'
-            + _html_estimate(cell.metric(metric), return_at_chance(cell, metric)) + "</tr>"
+            + html_estimate(cell.metric(metric), return_at_chance(cell, metric)) + "</tr>"
             for rank, cell in enumerate(best, start=1)]
-    return _html_table(["rank", "env", "agent", "attack", "defense", "runs",
+    return html_table(["rank", "env", "agent", "attack", "defense", "runs",
                         with_arrow(metric)], rows)
 
 
@@ -88,8 +88,8 @@ def _front_suite(board: Leaderboard, suite: str, page: str) -> list[str]:
     """A suite's block on the front page: its ranked headline table and counts."""
     cells = [cell for cell in board.cells if cell.key.suite == suite]
     metric = main_metric(cells)
-    out = [f'<section id="suite-{_esc(PurePosixPath(page).stem)}">',
-           f'<h2><a href="{_esc(page)}">{_esc(suite)}</a></h2>']
+    out = [f'<section id="suite-{esc(PurePosixPath(page).stem)}">',
+           f'<h2><a href="{esc(page)}">{esc(suite)}</a></h2>']
     facts = [f"{len(cells)} cells, {sum(c.runs_ok for c in cells)} of "
              f"{sum(c.runs_total for c in cells)} runs ok"]
     if metric is not None:
@@ -103,8 +103,8 @@ def _front_suite(board: Leaderboard, suite: str, page: str) -> list[str]:
     shown = "" if len(cells) <= FRONT_ROWS else f"; the best {FRONT_ROWS} shown"
     ranked_by = (f"ranked by {with_arrow(metric)} (IQM [95% CI]){shown}"
                  if metric is not None else "no return or success metric to rank by")
-    out.append(f'<p class="note">{_esc("; ".join(facts))}; {_esc(ranked_by)}. '
-               f'<a href="{_esc(page)}">All tables and plots</a>.</p>')
+    out.append(f'<p class="note">{esc("; ".join(facts))}; {esc(ranked_by)}. '
+               f'<a href="{esc(page)}">All tables and plots</a>.</p>')
     if metric is not None:
         out += _front_table(cells, metric)
     return [*out, "</section>"]
@@ -124,37 +124,37 @@ AGGREGATES_NOTE = (
 
 def _html_aggregates(found: SuiteAggregate) -> list[str]:
     """The IQM table, the performance profile and the probability-of-improvement matrix."""
-    rows = ["<tr>" + f"<td>{_esc(a.agent)}</td>" + f'<td class="num">{a.envs}</td>'
-            + f'<td class="num">{a.runs}</td>' + _html_estimate(a.score) + "</tr>"
+    rows = ["<tr>" + f"<td>{esc(a.agent)}</td>" + f'<td class="num">{a.envs}</td>'
+            + f'<td class="num">{a.runs}</td>' + html_estimate(a.score) + "</tr>"
             for a in found.agents]
     profiles = [(a.agent, CurveBand(steps=found.taus, mean=a.profile, low=a.profile,
                                     high=a.profile)) for a in found.agents if a.runs]
     names = [a.agent for a in found.agents]
-    matrix = ["<tr>" + f"<td>{_esc(x)}</td>" + "".join(
+    matrix = ["<tr>" + f"<td>{esc(x)}</td>" + "".join(
         f'<td class="num">{MISSING}</td>' if x == y else
         f'<td class="num">{found.probability(x, y):.2f}</td>' for y in names) + "</tr>"
         for x in names]
-    return [f'<section id="{AGGREGATES_ID}">', f"<h2>{_esc(AGGREGATES_TITLE)}</h2>",
-            f'<p class="note">{_esc(AGGREGATES_NOTE)}</p>',
-            *_html_table(["agent", "envs", "runs", f"IQM of Ĵ ↑ [{CI_LEVEL:.0%} CI]"], rows),
+    return [f'<section id="{AGGREGATES_ID}">', f"<h2>{esc(AGGREGATES_TITLE)}</h2>",
+            f'<p class="note">{esc(AGGREGATES_NOTE)}</p>',
+            *html_table(["agent", "envs", "runs", f"IQM of Ĵ ↑ [{CI_LEVEL:.0%} CI]"], rows),
             '<div class="plots">',
             *svg.small_multiples(profiles, f"Performance profile (normalized return/test): "
                                            f"{found.suite}",
                                  x_label="τ (normalized return/test)",
                                  y_label="share of runs with score > τ"),
             "</div>", "<h3>Probability of improvement P(row &gt; column)</h3>",
-            *_html_table(["agent", *names], matrix), "</section>"]
+            *html_table(["agent", *names], matrix), "</section>"]
 
 
 def render_index_html(board: Leaderboard) -> str:
     """The front page: counts, then one ranked headline table per suite (see the module
     docstring)."""
     if not board.sections:
-        return _page(TITLE, [f'<p class="note">{_esc(NO_RUNS)}</p>'])
+        return _page(TITLE, [f'<p class="note">{esc(NO_RUNS)}</p>'])
     pages = suite_pages(board)
-    content = [f'<p class="note">{_esc(_describe_counts(board))} '
-               f"{_esc(_describe_statistics())} {_esc(CHANCE_NOTE)}</p>",
-               "<nav><ul>", *(f'<li><a href="{_esc(page)}">{_esc(suite)}</a></li>'
+    content = [f'<p class="note">{esc(describe_counts(board))} '
+               f"{esc(describe_statistics())} {esc(CHANCE_NOTE)}</p>",
+               "<nav><ul>", *(f'<li><a href="{esc(page)}">{esc(suite)}</a></li>'
                               for suite, page in pages.items()), "</ul></nav>"]
     for suite, page in pages.items():
         content += _front_suite(board, suite, page)
@@ -171,20 +171,20 @@ def render_suite_html(board: Leaderboard, suite: str) -> str:
     roc = [curve for curve in board.roc if curve.key.suite == suite]
     cells = [cell for _, section in indexed for cell in section.cells]
     aggregate = next((a for a in board.aggregates if a.suite == suite), None)
-    nav = [*([f'<li><a href="#{AGGREGATES_ID}">{_esc(AGGREGATES_TITLE)}</a></li>']
+    nav = [*([f'<li><a href="#{AGGREGATES_ID}">{esc(AGGREGATES_TITLE)}</a></li>']
              if aggregate else []),
-           *(f'<li><a href="#{_html_section_id(i)}">{_esc(s.env)}</a></li>' for i, s in indexed),
-           *([f'<li><a href="#{LEVELS_ID}">{_esc(LEVELS_TITLE)}</a></li>'] if sweeps else []),
-           *([f'<li><a href="#{DETECTION_ID}">{_esc(DETECTION_TITLE)}</a></li>']
+           *(f'<li><a href="#{html_section_id(i)}">{esc(s.env)}</a></li>' for i, s in indexed),
+           *([f'<li><a href="#{LEVELS_ID}">{esc(LEVELS_TITLE)}</a></li>'] if sweeps else []),
+           *([f'<li><a href="#{DETECTION_ID}">{esc(DETECTION_TITLE)}</a></li>']
              if detection else [])]
     content = ['<p><a href="../index.html">← all suites</a></p>',
                f'<p class="note">{len(cells)} cells, {sum(c.runs_ok for c in cells)} of '
-               f"{sum(c.runs_total for c in cells)} runs ok. {_esc(_describe_statistics())} "
-               f"{_esc(CHANCE_NOTE)}</p>", "<nav><ul>", *nav, "</ul></nav>"]
+               f"{sum(c.runs_total for c in cells)} runs ok. {esc(describe_statistics())} "
+               f"{esc(CHANCE_NOTE)}</p>", "<nav><ul>", *nav, "</ul></nav>"]
     if aggregate is not None:
         content += _html_aggregates(aggregate)
     for index, section in indexed:
-        content += _html_section(index, section, board.attention_of(section))
-    content += _html_level_sweeps(sweeps)
-    content += _html_detection(detection, floors, roc)
+        content += html_section(index, section, board.attention_of(section))
+    content += html_level_sweeps(sweeps)
+    content += html_detection(detection, floors, roc)
     return _page(f"{TITLE}: {suite}", content)

@@ -75,14 +75,14 @@ def format_csv_number(value: float) -> str:
     return "nan" if math.isnan(value) else f"{value + 0.0:.6g}"
 
 
-def _describe_statistics() -> str:
+def describe_statistics() -> str:
     """The sentence that says how every estimate was computed."""
     return (f"Each value is the IQM over seeds of the ok runs, with a stratified-bootstrap "
             f"{CI_LEVEL:.0%} CI ({BOOTSTRAP_REPS} resamples, seed {BOOTSTRAP_SEED}): "
             f"IQM [low, high].")
 
 
-def _describe_counts(board: Leaderboard) -> str:
+def describe_counts(board: Leaderboard) -> str:
     """``N of M runs ok in K cells``."""
     return f"{board.runs_ok} of {board.runs_total} runs ok in {len(board.cells)} cells."
 
@@ -183,7 +183,7 @@ def _md_attention(index: int, maps: Sequence[AttentionMap], page: str) -> list[s
             for m in maps for r, label in enumerate(m.row_labels)]
     return [f"**Attention** (`{md_text(maps[0].name)}`, mean over the ok seeds of the final "
             f"greedy policy's weights on probe states of the test levels): heatmaps in "
-            f"{md_link(f'{page}#{_html_section_id(index)}')}.", "",
+            f"{md_link(f'{page}#{html_section_id(index)}')}.", "",
             *md_table(["agent", "attack", "defense", "seeds", "row",
                         *(f"head {h}" for h in range(heads))], rows), ""]
 
@@ -251,7 +251,7 @@ def render_markdown(board: Leaderboard) -> str:
     lines = [f"# {TITLE}", ""]
     if not board.sections:
         return "\n".join([*lines, NO_RUNS, ""])
-    lines += [_describe_counts(board), _describe_statistics(), CHANCE_NOTE, ""]
+    lines += [describe_counts(board), describe_statistics(), CHANCE_NOTE, ""]
     pages = suite_pages(board)
     for index, section in enumerate(board.sections):
         lines += _md_section(section)
@@ -349,32 +349,32 @@ CHANCE_NOTE = (f"{AT_CHANCE.capitalize()}: a greedy return whose CI does not lie
                f"whose AUROC CI contains 0.5. ↑: higher is better, ↓: lower is better.")
 
 
-def _esc(value: object) -> str:
+def esc(value: object) -> str:
     """HTML-escape any value, quotes included (safe in text and attributes)."""
     return html.escape(str(value), quote=True)
 
 
-def _html_estimate(summary: Summary | None, at_chance: bool = False) -> str:
+def html_estimate(summary: Summary | None, at_chance: bool = False) -> str:
     """A number cell: ``IQM [low, high]``, its IQM as the sort key, and the chance flag."""
     if summary is None or summary.n == 0:
-        return f'<td class="num">{_esc(format_estimate(summary))}</td>'
+        return f'<td class="num">{esc(format_estimate(summary))}</td>'
     sort = (f' data-sort="{format_csv_number(summary.value)}"'
             if math.isfinite(summary.value) else "")
     flag = f' <span class="chance">{AT_CHANCE}</span>' if at_chance else ""
-    return (f'<td class="num"{sort}>{_esc(format_number(summary.value))} <span class="ci">'
-            f"[{_esc(format_number(summary.ci_low))}, {_esc(format_number(summary.ci_high))}]"
+    return (f'<td class="num"{sort}>{esc(format_number(summary.value))} <span class="ci">'
+            f"[{esc(format_number(summary.ci_low))}, {esc(format_number(summary.ci_high))}]"
             f"</span>{flag}</td>")
 
 
-def _html_table(header: Sequence[str], rows: Sequence[str]) -> list[str]:
+def html_table(header: Sequence[str], rows: Sequence[str]) -> list[str]:
     """A sortable table in its own horizontally scrolling box (first column sticky)."""
     return ['<div class="scroll"><table class="sortable">',
-            "<thead><tr>" + "".join(f'<th title="click to sort">{_esc(h)}</th>' for h in header)
+            "<thead><tr>" + "".join(f'<th title="click to sort">{esc(h)}</th>' for h in header)
             + "</tr></thead>", "<tbody>", *rows, "</tbody>", "</table></div>"]
 
 
 def _html_key(cell: Cell) -> str:
-    return "".join(f"<td>{_esc(v)}</td>" for v in (cell.key.agent, cell.key.attack,
+    return "".join(f"<td>{esc(v)}</td>" for v in (cell.key.agent, cell.key.attack,
                                                   cell.key.defense))
 
 
@@ -382,10 +382,10 @@ def _html_headline(section: Section) -> list[str]:
     names = section.headline_names
     rows = [('<tr class="has-failed">' if cell.runs_ok < cell.runs_total else "<tr>")
             + _html_key(cell) + f'<td class="num">{cell.runs_ok}/{cell.runs_total}</td>'
-            + "".join(_html_estimate(cell.metric(name), return_at_chance(cell, name))
+            + "".join(html_estimate(cell.metric(name), return_at_chance(cell, name))
                       for name in names) + "</tr>"
             for cell in section.cells]
-    return _html_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)
+    return html_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)
 
 
 def _html_security(section: Section) -> list[str]:
@@ -394,15 +394,15 @@ def _html_security(section: Section) -> list[str]:
         return []
     rows = [('<tr class="has-failed">' if cell.runs_ok < cell.runs_total else "<tr>")
             + _html_key(cell) + f'<td class="num">{cell.runs_ok}/{cell.runs_total}</td>'
-            + "".join(_html_estimate(cell.metric(name)) for name in names) + "</tr>"
+            + "".join(html_estimate(cell.metric(name)) for name in names) + "</tr>"
             for cell in section.attacked_cells]
     return ["<h3>Security (against the matched clean run of each seed)</h3>",
-            *_html_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)]
+            *html_table(["agent", "attack", "defense", "runs", *map(with_arrow, names)], rows)]
 
 
 def _html_failed(section: Section) -> list[str]:
-    items = [f"<li>{_esc(cell.key.label)}, seed {run.seed}: "
-             f'<span class="status">{_esc(run.status)}</span>: {_esc(_error_text(run.error))}</li>'
+    items = [f"<li>{esc(cell.key.label)}, seed {run.seed}: "
+             f'<span class="status">{esc(run.status)}</span>: {esc(_error_text(run.error))}</li>'
              for cell in section.cells for run in cell.failed]
     if not items:
         return []
@@ -411,12 +411,12 @@ def _html_failed(section: Section) -> list[str]:
 
 
 def _html_all_metrics(section: Section) -> list[str]:
-    rows = [f"<tr>{_html_key(cell)}<td>{_esc(name)}</td><td class=\"num\">{summary.n}</td>"
-            f"{_html_estimate(summary)}<td class=\"num\">{_esc(format_number(summary.mean))}</td>"
-            f"<td class=\"num\">{_esc(format_number(summary.median))}</td></tr>"
+    rows = [f"<tr>{_html_key(cell)}<td>{esc(name)}</td><td class=\"num\">{summary.n}</td>"
+            f"{html_estimate(summary)}<td class=\"num\">{esc(format_number(summary.mean))}</td>"
+            f"<td class=\"num\">{esc(format_number(summary.median))}</td></tr>"
             for cell in section.cells for name, summary in cell.metrics]
     header = ["agent", "attack", "defense", "metric", "n", ESTIMATE_HEADER, "mean", "median"]
-    body = _html_table(header, rows) if rows else ["<p>No metrics recorded.</p>"]
+    body = html_table(header, rows) if rows else ["<p>No metrics recorded.</p>"]
     return [f"<details><summary>All metrics ({len(rows)})</summary>", *body, "</details>"]
 
 
@@ -456,24 +456,24 @@ def _html_attention(maps: Sequence[AttentionMap]) -> list[str]:
             '<div class="plots">', *plots, "</div>"]
 
 
-def _html_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
+def html_level_sweeps(sweeps: Sequence[LevelSweep]) -> list[str]:
     """The metric-versus-train_levels plots, each followed by its table."""
     if not sweeps:
         return []
-    out = [f'<section id="{LEVELS_ID}">', f"<h2>{_esc(LEVELS_TITLE)}</h2>",
-           f'<p class="note">{_esc(ESTIMATE_HEADER)} over the ok seeds at each number of '
+    out = [f'<section id="{LEVELS_ID}">', f"<h2>{esc(LEVELS_TITLE)}</h2>",
+           f'<p class="note">{esc(ESTIMATE_HEADER)} over the ok seeds at each number of '
            f"training levels.</p>"]
     for sweep in sweeps:
         title = f"{sweep.metric} vs train_levels (IQM, {CI_LEVEL:.0%} CI): {sweep.title}"
-        rows = ["<tr>" + "".join(f"<td>{_esc(v)}</td>" for v in (line.agent, line.attack,
+        rows = ["<tr>" + "".join(f"<td>{esc(v)}</td>" for v in (line.agent, line.attack,
                                                                  line.defense))
-                + "".join(_html_estimate(s) for s in summaries) + "</tr>"
+                + "".join(html_estimate(s) for s in summaries) + "</tr>"
                 for line, summaries in _sweep_cells(sweep)]
-        out += [f"<h3>{_esc(sweep.title)}: {_esc(sweep.metric)}</h3>",
-                f'<p class="note">Fixed env fields: <code>{_esc(sweep.fixed)}</code></p>',
+        out += [f"<h3>{esc(sweep.title)}: {esc(sweep.metric)}</h3>",
+                f'<p class="note">Fixed env fields: <code>{esc(sweep.fixed)}</code></p>',
                 svg.level_sweep_chart([(line.label, line.points) for line in sweep.lines],
                                       sweep.train_levels, title, y_label=sweep.metric),
-                *_html_table(_sweep_header(sweep), rows)]
+                *html_table(_sweep_header(sweep), rows)]
     return [*out, "</section>"]
 
 
@@ -499,38 +499,38 @@ def _roc_charts(curves: Sequence[RocCurve]) -> list[str]:
     return charts
 
 
-def _html_detection(detection: Sequence[DetectionRow], floors: Sequence[Floor],
+def html_detection(detection: Sequence[DetectionRow], floors: Sequence[Floor],
                     roc: Sequence[RocCurve]) -> list[str]:
     """The detection table, the robustness floors and the grid of ROC curves (of one suite)."""
     if not detection:
         return []
-    rows = ["<tr>" + "".join(f"<td>{_esc(v)}</td>" for v in _detection_key_cells(row))
-            + "".join(_html_estimate(row.metric(c), c == "auroc"
+    rows = ["<tr>" + "".join(f"<td>{esc(v)}</td>" for v in _detection_key_cells(row))
+            + "".join(html_estimate(row.metric(c), c == "auroc"
                                      and auroc_at_chance(row.metric(c)))
                       for c in DETECTION_COLUMNS) + "</tr>"
             for row in detection]
-    out = [f'<section id="{DETECTION_ID}">', f"<h2>{_esc(DETECTION_TITLE)}</h2>",
-           f'<p class="note">{_esc(DETECTION_NOTE)}</p>',
-           *_html_table([*DETECTION_KEY_HEADER, *map(with_arrow, DETECTION_COLUMNS)], rows)]
+    out = [f'<section id="{DETECTION_ID}">', f"<h2>{esc(DETECTION_TITLE)}</h2>",
+           f'<p class="note">{esc(DETECTION_NOTE)}</p>',
+           *html_table([*DETECTION_KEY_HEADER, *map(with_arrow, DETECTION_COLUMNS)], rows)]
     if floors:
-        floor_rows = ["<tr>" + "".join(f"<td>{_esc(v)}</td>" for v in _floor_cells(f))
+        floor_rows = ["<tr>" + "".join(f"<td>{esc(v)}</td>" for v in _floor_cells(f))
                       + "</tr>" for f in floors]
-        out += ["<h3>Robustness floors</h3>", *_html_table(FLOOR_HEADER, floor_rows)]
+        out += ["<h3>Robustness floors</h3>", *html_table(FLOOR_HEADER, floor_rows)]
     if roc:
         out += ["<h3>ROC curves (seed mean; dashed: chance)</h3>", '<div class="grid">',
                 *_roc_charts(roc), "</div>"]
     return [*out, "</section>"]
 
 
-def _html_section_id(index: int) -> str:
+def html_section_id(index: int) -> str:
     """The HTML anchor of the ``index``-th (suite, env) section, also cited in Markdown."""
     return f"section-{index}"
 
 
-def _html_section(index: int, section: Section,
+def html_section(index: int, section: Section,
                   maps: Sequence[AttentionMap] = ()) -> list[str]:
-    return [f'<section id="{_html_section_id(index)}">',
-            f"<h2>{_esc(_section_title(section))}</h2>",
+    return [f'<section id="{html_section_id(index)}">',
+            f"<h2>{esc(_section_title(section))}</h2>",
             *_html_headline(section), *_html_security(section), *_html_failed(section),
             *_section_plots(section), *_html_attention(maps),
             *_html_all_metrics(section), "</section>"]
